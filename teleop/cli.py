@@ -1,0 +1,318 @@
+"""The ``teleop`` command line.
+
+    teleop experiment list
+    teleop experiment run NAME [--out DIR] [--scenario FILE.toml] [--set KEY=VALUE ...]
+    teleop scenario keys [NAME]
+    teleop scenario show NAME [--scenario FILE.toml] [--set KEY=VALUE ...]
+    teleop demo [--out DIR]
+    teleop --version
+
+Exit codes: 0 success (for runs: every claim passed), 1 a claim failed, 2 a usage or configuration
+error (printed as one line ``teleop: error: ...`` on stderr, never a traceback).
+
+Adding a command: write ``_add_<name>(subparsers)`` that creates its parser and sets ``func`` (a handler
+``(args) -> int``) with ``set_defaults``, and append it to :data:`COMMANDS`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib.metadata
+import os
+import sys
+import textwrap
+from typing import Callable, Sequence
+
+from common.params import ConfigError
+
+#: The experiment run by ``teleop demo`` (until the demo starts the distributed processes).
+DEMO_EXPERIMENT = "fig4.5"
+
+PROG = "teleop"
+_MAX_METRIC_LINES = 40
+
+_SET_HELP = ("override one scenario key, repeatable (--set a=1 --set b.c=2). KEY is dotted "
+             "(slave.plant.inertia_kgm2; faults[0].t_s indexes a list of tables); VALUE is a TOML value "
+             "(1.5, 2e-3, true, \"text\", [1, 2]); a bare word is accepted for string keys (mode=force). "
+             "Units are those listed by 'teleop scenario keys NAME'. Applied after --scenario. "
+             "Default: none")
+_SCENARIO_HELP = ("TOML file with scenario keys to change (a partial scenario: keys not given keep the "
+                  "experiment's defaults; the scenario.toml of a run folder works too). Default: none")
+
+
+def _version() -> str:
+    try:
+        return importlib.metadata.version("teleop-smc")
+    except importlib.metadata.PackageNotFoundError:
+        return "unknown"
+
+
+class _Formatter(argparse.HelpFormatter):
+    """Wraps description/epilog paragraphs; keeps paragraphs with indented lines (examples) as written."""
+
+    def __init__(self, prog: str) -> None:
+        super().__init__(prog, max_help_position=30, width=100)
+
+    def _fill_text(self, text: str, width: int, indent: str) -> str:
+        paras = []
+        for para in text.split("\n\n"):
+            lines = para.splitlines()
+            if any(line.startswith(" ") for line in lines[1:]) or len(lines) > 1:
+                paras.append("\n".join(indent + line for line in lines))
+            else:
+                paras.append(textwrap.fill(" ".join(para.split()), width, initial_indent=indent,
+                                           subsequent_indent=indent))
+        return "\n\n".join(paras)
+
+
+# ----------------------------------------------------------------------------------------------------
+# output helpers
+
+
+def _fmt_value(v: object) -> str:
+    if isinstance(v, bool) or v is None:
+        return {True: "true", False: "false", None: "null (non-finite)"}[v]
+    if isinstance(v, float):
+        return f"{v:.6g}"
+    if isinstance(v, list):
+        s = "[" + ", ".join(_fmt_value(x) for x in v[:8]) + (", ..." if len(v) > 8 else "") + "]"
+        return s
+    return str(v)
+
+
+def _display_path(p: str) -> str:
+    try:
+        rel = os.path.relpath(p)
+    except ValueError:
+        return p
+    return p if rel.startswith("..") else rel
+
+
+def _print_summary(summary: dict) -> None:
+    print(f"experiment {summary['experiment']}: {summary['title']} (thesis figures {summary['thesis_figures']})")
+    claims = summary.get("claims", [])
+    if claims:
+        print("claims:")
+        for c in claims:
+            unit = f" {c['unit']}" if c.get("unit") else ""
+            measured = c.get("measured_raw") if c.get("measured_nonfinite") else _fmt_value(c["measured"])
+            print(f"  {'PASS' if c['pass'] else 'FAIL'}  {c['claim']}: measured {measured}{unit} "
+                  f"{c['op']} {_fmt_value(c['bound'])}{unit}")
+    else:
+        print("claims: none")
+    metrics = summary.get("metrics", {})
+    units = summary.get("units", {})
+    if metrics:
+        print("metrics:")
+        items = list(metrics.items())
+        for k, v in items[:_MAX_METRIC_LINES]:
+            unit = f" {units[k]}" if units.get(k) else ""
+            print(f"  {k} = {_fmt_value(v)}{unit}")
+        if len(items) > _MAX_METRIC_LINES:
+            print(f"  ... {len(items) - _MAX_METRIC_LINES} more in summary.json")
+    if summary.get("figures"):
+        print("figures: " + ", ".join(summary["figures"]))
+    notes = summary.get("notes", {})
+    if notes.get("nonfinite_values"):
+        print("note: non-finite values written as null: " + ", ".join(notes["nonfinite_values"]))
+    if notes.get("missing_figures"):
+        print("note: figures listed but not written: " + ", ".join(notes["missing_figures"]))
+    n_fail = sum(1 for c in claims if not c["pass"])
+    if n_fail:
+        print(f"result: {n_fail} of {len(claims)} claims FAILED")
+    else:
+        print(f"result: all {len(claims)} claims passed")
+    print(f"run folder: {_display_path(summary['run']['out_dir'])}")
+
+
+def _run_and_report(name: str, out: str | None, scenario: str | None, overrides: Sequence[str]) -> int:
+    from experiments import framework
+
+    summary = framework.run_experiment(name, out_dir=out, overrides=overrides or (), scenario_file=scenario)
+    _print_summary(summary)
+    return 0 if summary["all_claims_pass"] else 1
+
+
+# ----------------------------------------------------------------------------------------------------
+# teleop experiment
+
+
+def _cmd_experiment_list(args: argparse.Namespace) -> int:
+    from experiments import framework
+
+    exps = framework.all_experiments()
+    if not exps:
+        print("no experiments are registered yet")
+        return 0
+    wn = max(len(e.name) for e in exps)
+    wf = max(len(e.figures) for e in exps)
+    for e in exps:
+        print(f"{e.name.ljust(wn)}  {e.figures.ljust(wf)}  {e.title}")
+    return 0
+
+
+def _cmd_experiment_run(args: argparse.Namespace) -> int:
+    return _run_and_report(args.name, args.out, args.scenario, args.overrides)
+
+
+def _add_experiment(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("experiment", help="list and run the thesis experiments",
+                       description="List and run the experiments that reproduce the thesis figures.",
+                       formatter_class=_Formatter)
+    ps = p.add_subparsers(dest="action", metavar="ACTION", required=True)
+    pl = ps.add_parser("list", help="one line per experiment: name, thesis figures, title",
+                       description="List the experiments in thesis order: name, thesis figures, title.",
+                       formatter_class=_Formatter)
+    pl.set_defaults(func=_cmd_experiment_list)
+    pr = ps.add_parser(
+        "run", help="run one experiment and write its run folder",
+        description="Run one experiment: resolve its scenario (defaults, then --scenario, then --set), "
+                    "simulate, write figures, summary.json and scenario.toml into the run folder and print "
+                    "the claims (PASS/FAIL) and metrics.",
+        epilog="exit status: 0 every claim passed, 1 a claim failed, 2 usage or configuration error\n\n"
+               "example:\n  teleop experiment run fig4.5 --out runs/try1 --set seed=3",
+        formatter_class=_Formatter)
+    pr.add_argument("name", metavar="NAME", help="experiment name, e.g. fig4.5 (see 'teleop experiment list')")
+    pr.add_argument("--out", metavar="DIR", default=None,
+                    help="run folder to write (created if missing; existing files are overwritten). "
+                         "Default: runs/NAME-YYYYmmdd-HHMMSS in the current directory")
+    pr.add_argument("--scenario", metavar="FILE.toml", default=None, help=_SCENARIO_HELP)
+    pr.add_argument("--set", dest="overrides", metavar="KEY=VALUE", action="append", default=[], help=_SET_HELP)
+    pr.set_defaults(func=_cmd_experiment_run)
+
+
+# ----------------------------------------------------------------------------------------------------
+# teleop scenario
+
+
+def _cmd_scenario_keys(args: argparse.Namespace) -> int:
+    from common.config import key_reference
+    from experiments import framework
+
+    if args.name:
+        exp = framework.get(args.name)
+        cls = exp.scenario_class
+        print(f"scenario keys of {exp.name} ({cls.__name__}); set them with --set KEY=VALUE or a TOML file")
+        print()
+        print(key_reference(cls), end="")
+        return 0
+    exps = framework.all_experiments()
+    if not exps:
+        print("no experiments are registered yet")
+        return 0
+    groups: dict[type, list[str]] = {}
+    for e in exps:
+        groups.setdefault(e.scenario_class, []).append(e.name)
+    for n, (cls, names) in enumerate(groups.items()):
+        if n:
+            print()
+        print(f"{cls.__name__} (experiments {', '.join(names)})")
+        print()
+        print(key_reference(cls), end="")
+    return 0
+
+
+def _cmd_scenario_show(args: argparse.Namespace) -> int:
+    from common.config import dump_toml, to_dict
+    from experiments import framework
+
+    exp = framework.get(args.name)
+    scenario = framework.resolve_scenario(exp, args.scenario, args.overrides)
+    print(dump_toml(to_dict(scenario), header=f"scenario of experiment {exp.name}: {exp.title}"), end="")
+    return 0
+
+
+def _add_scenario(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("scenario", help="inspect scenario keys and resolved scenarios",
+                       description="Inspect the configuration keys of the experiments' scenarios.",
+                       formatter_class=_Formatter)
+    ps = p.add_subparsers(dest="action", metavar="ACTION", required=True)
+    pk = ps.add_parser("keys", help="key reference: key, type, unit, default, range, meaning",
+                       description="Print the key reference (key, type, unit, default, admissible range, "
+                                   "meaning) of an experiment's scenario, or of every experiment's scenario "
+                                   "class when NAME is omitted.",
+                       formatter_class=_Formatter)
+    pk.add_argument("name", metavar="NAME", nargs="?", default=None,
+                    help="experiment name (default: all experiments)")
+    pk.set_defaults(func=_cmd_scenario_keys)
+    pw = ps.add_parser("show", help="print the resolved scenario as TOML",
+                       description="Print the scenario NAME would run with (defaults, then --scenario, then "
+                                   "--set) as TOML; the output can be edited and passed back with --scenario.",
+                       formatter_class=_Formatter)
+    pw.add_argument("name", metavar="NAME", help="experiment name, e.g. fig4.5")
+    pw.add_argument("--scenario", metavar="FILE.toml", default=None, help=_SCENARIO_HELP)
+    pw.add_argument("--set", dest="overrides", metavar="KEY=VALUE", action="append", default=[], help=_SET_HELP)
+    pw.set_defaults(func=_cmd_scenario_show)
+
+
+# ----------------------------------------------------------------------------------------------------
+# teleop demo
+
+
+def _cmd_demo(args: argparse.Namespace) -> int:
+    return _run_and_report(DEMO_EXPERIMENT, args.out, None, ())
+
+
+def _add_demo(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("demo", help=f"run the demonstration (currently experiment {DEMO_EXPERIMENT})",
+                       description=f"Run the demonstration: for now the experiment {DEMO_EXPERIMENT} with its "
+                                   f"default scenario; prints its summary and the run folder.",
+                       epilog="exit status: 0 every claim passed, 1 a claim failed, 2 configuration error",
+                       formatter_class=_Formatter)
+    p.add_argument("--out", metavar="DIR", default=None,
+                   help=f"run folder to write. Default: runs/{DEMO_EXPERIMENT}-YYYYmmdd-HHMMSS in the current "
+                        f"directory")
+    p.set_defaults(func=_cmd_demo)
+
+
+# ----------------------------------------------------------------------------------------------------
+# parser and entry point
+
+#: Functions adding one top-level command each (in --help order).
+COMMANDS: list[Callable[[argparse._SubParsersAction], None]] = [_add_experiment, _add_scenario, _add_demo]
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog=PROG,
+        description="Bilateral teleoperation with discrete-time sliding-mode control: run the thesis "
+                    "experiments and inspect their scenarios.",
+        epilog="Run 'teleop COMMAND --help' for the flags of a command.",
+        formatter_class=_Formatter)
+    parser.add_argument("--version", action="version", version=f"{PROG} {_version()}")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
+    for add in COMMANDS:
+        add(sub)
+    return parser
+
+
+def _error(msg: str) -> int:
+    msg = " ".join(str(msg).split("\n")).strip()
+    print(f"{PROG}: error: {msg}", file=sys.stderr)
+    return 2
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = build_parser()
+    try:
+        args = parser.parse_args(argv)
+    except SystemExit as e:  # --help, --version, usage errors (argparse already printed)
+        code = e.code
+        return code if isinstance(code, int) else (0 if code is None else 2)
+    try:
+        return int(args.func(args))
+    except ConfigError as e:
+        return _error(str(e))
+    except KeyboardInterrupt:
+        print(f"{PROG}: interrupted", file=sys.stderr)
+        return 130
+    except BrokenPipeError:  # e.g. 'teleop scenario keys | head'
+        try:
+            sys.stdout = open(os.devnull, "w")
+        except OSError:
+            pass
+        return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
