@@ -1,0 +1,212 @@
+"""Bilateral control laws of chapter 5, one side at a time.
+
+Each side runs in its own process (or lockstep slot), with its own fresh measurements and the peer's latest
+received (delayed) signals, and applies only its own input. Objectives with scaling (5.7)-(5.8):
+``x_s = alpha x_m`` and ``F_m = -beta F_s``, forces on each side's environment (the master's environment is
+the operator's hand). Unscaled: alpha = beta = 1 (5.1)-(5.2).
+
+* (a) force-position (Fig. 1.2, Section 5.4): :class:`SlavePositionLaw` (SMPC (3.19) tracking ``alpha x_m``)
+  and :class:`MasterForceLaw` (SMFC (3.32) tracking ``-beta F_s``).
+* (b) force-hybrid (Fig. 5.3): :class:`SlaveHybridLaw` (the cascaded SMHC of chapter 4 with +-F_lim, the
+  reflex that bounds the contact force whatever the delay) with the same master.
+* (c) task-based decentralised (5.10)-(5.43): :class:`TaskLaw`, the same law on both sides. Position task
+  ``sigma_x = C e_x + e_x_dot`` with ``e_x = x_s - alpha x_m`` (5.15)-(5.18), force task
+  ``sigma_f = F_m + beta F_s`` (5.16), (5.25); ``B_t = T B`` (5.34) with the environments' estimated damping
+  (it is singular without, THESIS-NOTES), and ``u_k = u_{k-1} - lambda B_t^{-1} (sigma_t_dot + D_t sigma_t)``
+  (5.43). The law is written for N >= 2 peers (peer 0 the master, 1..N-1 slaves): N-1 position consensus
+  tasks ``x_i - alpha_i x_0`` and one force-balance task ``F_0 + sum_i beta_i F_i``; the two-peer case is
+  the thesis's. Every peer computes the whole ``u`` from its fresh own signals and the others' delayed ones
+  and applies its own component, so the sides are interchangeable.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+
+from common.params import ConfigError, Params, param
+from common.smc import MODE_NAMES as SMC_MODE_NAMES
+from common.smc import SMFC, SMHC, SMPC, SMFCParams, SMFCState, SMHCParams, SMPCParams, SMPCState, lowpass_coeff
+
+__all__ = ["SlavePositionLaw", "MasterForceLaw", "SlaveHybridLaw", "TaskParams", "TaskLaw", "TaskState", "PeerSample",
+           "SMC_MODE_NAMES"]
+
+
+class SlavePositionLaw:
+    """(a) slave: SMPC on ``e = alpha x_m(delayed) - x_s``."""
+
+    def __init__(self, p: SMPCParams, mass: float, input_gain: float, dt_s: float, u_min: float, u_max: float,
+                 alpha: float = 1.0):
+        self.pc = SMPC(p, mass, input_gain, dt_s, u_min, u_max)
+        self.alpha = alpha
+
+    def new_state(self) -> SMPCState:
+        return SMPCState()
+
+    def step(self, st: SMPCState, x_s: float, x_m_peer: float, u_applied_prev: float | None = None) -> float:
+        return self.pc.step(st, self.alpha * x_m_peer - x_s, u_applied_prev)
+
+
+class MasterForceLaw:
+    """(a), (b) master: SMFC on ``sigma = -beta F_s(delayed) - F_m`` (force on the operator's hand)."""
+
+    def __init__(self, p: SMFCParams, mass: float, input_gain: float, dt_s: float, u_min: float, u_max: float,
+                 beta: float = 1.0):
+        self.fc = SMFC(p, mass, input_gain, dt_s, u_min, u_max)
+        self.beta = beta
+
+    def new_state(self) -> SMFCState:
+        return SMFCState()
+
+    def step(self, st: SMFCState, f_m: float, f_s_peer: float, u_applied_prev: float | None = None) -> float:
+        return self.fc.step(st, -self.beta * f_s_peer, f_m, u_applied_prev)
+
+
+class SlaveHybridLaw:
+    """(b) slave: the SMHC reflex with ``e_p = alpha x_m(delayed) - x_s`` and limits +-``force_limit``."""
+
+    def __init__(self, p: SMHCParams, mass: float, input_gain: float, dt_s: float, u_min: float, u_max: float,
+                 force_limit: float, alpha: float = 1.0):
+        if not (force_limit > 0 and math.isfinite(force_limit)):
+            raise ConfigError(f"force_limit: must be a positive finite force, got {force_limit!r}")
+        self.hc = SMHC(p, mass, input_gain, dt_s, u_min, u_max)
+        self.alpha = alpha
+        self.f_lim = force_limit
+
+    def new_state(self):
+        return self.hc.new_state()
+
+    def step(self, st, x_s: float, f_s: float, x_m_peer: float, u_applied_prev: float | None = None) -> float:
+        return self.hc.step(st, self.alpha * x_m_peer - x_s, f_s, self.f_lim, -self.f_lim, u_applied_prev)
+
+
+@dataclasses.dataclass(frozen=True)
+class TaskParams(Params):
+    """Task-based decentralised bilateral control (5.10)-(5.43)."""
+
+    c_per_s: float = param(60.0, unit="1/s", help="C_x of the position task (5.18)", min=0.0)
+    d_x_per_s: float = param(100.0, unit="1/s", help="D_t entry of the position task(s)", min=0.0)
+    d_f_per_s: float = param(300.0, unit="1/s", help="D_t entry of the force task", min=0.0)
+    lam_x: float = param(0.03, unit="1", help="scale on the position rows of the update", min=0.0,
+                         min_exclusive=True)
+    lam_f: float = param(0.3, unit="1", help="scale on the force row of the update", min=0.0,
+                         min_exclusive=True)
+    deriv_cutoff_rad_s: float = param(400.0, unit="rad/s", help="low-pass on the task error derivatives",
+                                      min=0.0)
+
+
+class TaskState:
+    __slots__ = ("u", "sig", "dsig", "ex", "dex", "started")
+
+    def __init__(self, n: int):
+        self.u = [0.0] * n
+        self.sig = [0.0] * n
+        self.dsig = [0.0] * n
+        self.ex = [0.0] * (n - 1)
+        self.dex = [0.0] * (n - 1)
+        self.started = False
+
+
+class TaskLaw:
+    """The task-space law for N peers; ``step`` returns this peer's input.
+
+    ``masses``, ``input_gains``: each peer's plant (M_i, b_u,i); ``damping_estimates``: each peer's
+    environment damping estimate b_hat,i (enters B_t's force row); ``alphas``/``betas`` per slave (index 0,
+    the master, has alpha = beta = 1 by definition). ``u_limits``: per peer (u_min, u_max).
+    """
+
+    def __init__(self, p: TaskParams, me: int, masses, input_gains, damping_estimates, alphas, betas, dt_s: float,
+                 u_limits):
+        n = len(masses)
+        if n < 2:
+            raise ConfigError("TaskLaw: needs at least two peers")
+        if not (len(input_gains) == len(damping_estimates) == len(alphas) == len(betas) == len(u_limits) == n):
+            raise ConfigError("TaskLaw: one mass, input gain, damping estimate, alpha, beta and limit per peer")
+        if not 0 <= me < n:
+            raise ConfigError(f"TaskLaw: peer index {me} out of range 0..{n - 1}")
+        if any(not (d > 0) for d in damping_estimates):
+            raise ConfigError("TaskLaw: every damping estimate must be > 0 (B_t is singular otherwise)")
+        self.n, self.me, self.dt = n, me, dt_s
+        self.alphas = [1.0] + [float(a) for a in alphas[1:]]
+        self.betas = [1.0] + [float(b) for b in betas[1:]]
+        b = [g / m for g, m in zip(input_gains, masses)]            # B_i = [0; b_u,i / M_i]
+        bt = np.zeros((n, n))
+        for i in range(1, n):                                       # position rows: sigma_i = C e + e_dot
+            bt[i - 1, 0] = -self.alphas[i] * b[0]
+            bt[i - 1, i] = b[i]
+        for j in range(n):                                          # force row: F_0 + sum beta_j F_j
+            bt[n - 1, j] = self.betas[j] * damping_estimates[j] * b[j]
+        self.bt = bt
+        inv = np.linalg.inv(bt)
+        lam = np.array([p.lam_x] * (n - 1) + [p.lam_f])
+        d = [p.d_x_per_s] * (n - 1) + [p.d_f_per_s]
+        # only this peer's row of lambda B_t^{-1} is needed: u_me += -row . (sigma_dot + D sigma)
+        self.row = [float(v) for v in (inv * lam[None, :])[me]]
+        self.rows = (inv * lam[None, :]).tolist()
+        self.d = d
+        self.c = p.c_per_s
+        self.a = lowpass_coeff(p.deriv_cutoff_rad_s, dt_s)
+        self.u_limits = [tuple(map(float, lim)) for lim in u_limits]
+
+    def new_state(self) -> TaskState:
+        return TaskState(self.n)
+
+    def step(self, st: TaskState, x, f, u_applied_prev: float | None = None) -> float:
+        """``x[i]``, ``f[i]``: positions and forces of every peer (own fresh, others as last received)."""
+        n, a, dt = self.n, self.a, self.dt
+        x0 = x[0]
+        sig = [0.0] * n
+        for i in range(1, n):
+            e = x[i] - self.alphas[i] * x0
+            if not st.started:
+                st.ex[i - 1] = e
+            de = a * st.dex[i - 1] + (1.0 - a) * (e - st.ex[i - 1]) / dt
+            st.ex[i - 1], st.dex[i - 1] = e, de
+            sig[i - 1] = self.c * e + de
+        fs = f[0]
+        for j in range(1, n):
+            fs += self.betas[j] * f[j]
+        sig[n - 1] = fs
+        if not st.started:
+            st.sig = list(sig)
+            st.started = True
+        incr = 0.0
+        for k in range(n):
+            ds = a * st.dsig[k] + (1.0 - a) * (sig[k] - st.sig[k]) / dt if k == n - 1 else \
+                (sig[k] - st.sig[k]) / dt
+            st.dsig[k] = ds
+            incr += self.row[k] * (ds + self.d[k] * sig[k])
+        st.sig = sig
+        me = self.me
+        u_prev = st.u[me] if u_applied_prev is None else u_applied_prev
+        u = u_prev - incr
+        lo, hi = self.u_limits[me]
+        if u > hi:
+            u = hi
+        elif u < lo:
+            u = lo
+        st.u[me] = u
+        return u
+
+
+class PeerSample:
+    """What one side tells the other each tick (the lockstep stand-in for a wire message).
+
+    ``seq`` and ``sent_tick`` let :class:`link.receiver.Receiver` keep the newest and know its age;
+    ``position`` (rad or m), ``velocity``, ``force`` (on the side's environment), ``mode`` (slave: the SMHC
+    mode, ``MODE_*`` of :mod:`common.smc`).
+    """
+
+    __slots__ = ("seq", "sent_tick", "epoch", "position", "velocity", "force", "mode")
+
+    def __init__(self, seq: int, sent_tick: int, position: float, velocity: float, force: float, mode: int = 0,
+                 epoch: int = 0):
+        self.seq = seq
+        self.sent_tick = sent_tick
+        self.epoch = epoch
+        self.position = position
+        self.velocity = velocity
+        self.force = force
+        self.mode = mode

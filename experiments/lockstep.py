@@ -1,0 +1,170 @@
+"""The lockstep runner: operator + master side + link + slave side + environment, tick by tick, one process.
+
+Deterministic for a seed (the link's random numbers are the only randomness), as fast as the CPU allows.
+Each tick: the master and the slave each take the newest sample their receiver holds, step, and hand their
+outgoing sample to their link direction; the links release what is due at the next tick (a 0 ms link delivers
+a sample sent at tick k at tick k+1).
+
+Metrics (all from true signals, SI units; see :func:`metrics`):
+``rms_position_error`` / ``max_position_error`` (x_s - alpha x_m), ``rms_force_error`` (F_m + beta F_s),
+``peak_slave_force``, ``force_limit``, ``steady_contact_force`` (mean over the last half of the longest contact
+interval), ``first_contact_overshoot`` (peak of the first contact interval over the steady force, minus 1),
+``free_motion_drag`` (RMS force felt while the slave touches nothing) and ``stable``.
+
+``stable`` is True when every recorded signal stays finite and below its bound (|x| < 100 rad, |F| < 10 N·m)
+and there is no contact limit cycle: within the hold window (``hold_window_s``) the slave leaves and
+re-enters contact at most twice, and the contact force's peak-to-peak there stays below 50 % of its mean.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+
+from common.bilateral import TaskLaw, TaskParams
+from common.environment import HandParams, WallParams, keyframes
+from common.params import ConfigError, Params, param
+from link.model import Link, LinkParams
+from link.receiver import Receiver
+from master.side import MasterParams, MasterSide
+from slave.side import SlaveParams, SlaveSide
+
+ARCHS = ("a", "b", "c")
+
+
+def _push_hold_retract() -> HandParams:
+    return HandParams(stiffness=0.5, damping=0.01,
+                      intent=keyframes((0.0, 1.0, 4.0, 6.0, 9.0, 10.0), (0.0, 0.0, 1.25, 1.25, 0.0, 0.0)))
+
+
+@dataclasses.dataclass(frozen=True)
+class BilateralScenario(Params):
+    """One bilateral run: both sides, the link and the run's length."""
+
+    arch: str = param("b", help="a: force-position, b: force-hybrid reflex, c: task-based", choices=ARCHS)
+    dt_s: float = param(1e-4, unit="s", help="control period of both sides", min=0.0, min_exclusive=True)
+    duration_s: float = param(10.0, unit="s", help="simulated time", min=0.0, min_exclusive=True)
+    seed: int = param(1, unit="1", help="seed of the link's random numbers", min=0)
+    alpha: float = param(1.0, unit="rad/rad", help="position scaling x_s = alpha x_m (5.7)", min=0.0,
+                         min_exclusive=True)
+    beta: float = param(1.0, unit="N·m/N·m", help="force scaling F_m = -beta F_s (5.8)", min=0.0,
+                        min_exclusive=True)
+    master: MasterParams = param(factory=lambda: MasterParams(hand=_push_hold_retract()), help="master side")
+    slave: SlaveParams = param(factory=SlaveParams, help="slave side")
+    task: TaskParams = param(factory=TaskParams, help="task-based law (architecture c)")
+    task_damping_estimate: float = param(0.5, unit="N·m·s/rad",
+                                         help="b_hat of both sides' environments in B_t (architecture c)",
+                                         min=0.0, min_exclusive=True)
+    to_slave: LinkParams = param(factory=LinkParams, help="link master -> slave")
+    to_master: LinkParams = param(factory=LinkParams, help="link slave -> master")
+    hold_window_s: tuple[float, ...] = param((4.5, 6.0), unit="s",
+                                             help="(start, end) of the contact hold used by 'stable'")
+
+    def check(self) -> None:
+        if len(self.hold_window_s) != 2 or not self.hold_window_s[0] < self.hold_window_s[1]:
+            raise ConfigError("BilateralScenario.hold_window_s: must be (start, end) with start < end")
+
+
+def _task_law(sc: BilateralScenario, me: int) -> TaskLaw:
+    mp, sp = sc.master.plant, sc.slave.plant
+    return TaskLaw(sc.task, me, [mp.inertia_kgm2, sp.inertia_kgm2],
+                   [mp.torque_constant_nm_per_a, sp.torque_constant_nm_per_a],
+                   [sc.task_damping_estimate] * 2, [1.0, sc.alpha], [1.0, sc.beta], sc.dt_s,
+                   [(-mp.current_limit_a, mp.current_limit_a), (-sp.current_limit_a, sp.current_limit_a)])
+
+
+def run(sc: BilateralScenario) -> dict[str, np.ndarray]:
+    """Run the scenario; return the recorded true signals (one row per tick)."""
+    dt = sc.dt_s
+    for lp, name in ((sc.to_slave, "to_slave"), (sc.to_master, "to_master")):
+        if abs(lp.dt_s - dt) > 1e-15:
+            raise ConfigError(f"{name}.dt_s ({lp.dt_s}) must equal dt_s ({dt})")
+    task_m = _task_law(sc, 0) if sc.arch == "c" else None
+    task_s = _task_law(sc, 1) if sc.arch == "c" else None
+    m = MasterSide(sc.master, sc.arch, dt, sc.beta, task_m)
+    s = SlaveSide(sc.slave, sc.arch, dt, sc.alpha, task_s)
+    l_ms = Link(sc.to_slave, seed=2 * sc.seed)
+    l_sm = Link(sc.to_master, seed=2 * sc.seed + 1)
+    r_s, r_m = Receiver(), Receiver()          # the slave's receiver of master samples, and vice versa
+    n = int(round(sc.duration_s / dt))
+    rec = {k: np.empty(n) for k in ("t", "x_m", "x_s", "f_m", "f_s", "u_m", "u_s", "f_s_hat", "f_m_hat",
+                                    "mode", "age_s", "age_m")}
+    t_a, xm_a, xs_a, fm_a, fs_a = rec["t"], rec["x_m"], rec["x_s"], rec["f_m"], rec["f_s"]
+    um_a, us_a, fsh_a, fmh_a, mode_a = rec["u_m"], rec["u_s"], rec["f_s_hat"], rec["f_m_hat"], rec["mode"]
+    ages, agem = rec["age_s"], rec["age_m"]
+    ms_in, sm_in = [], []
+    for k in range(n):
+        t = k * dt
+        peer_for_s = r_s.receive(l_ms.step(ms_in, k))
+        peer_for_m = r_m.receive(l_sm.step(sm_in, k))
+        # true signals at the start of the tick
+        t_a[k] = t
+        xm_a[k] = m.state.x
+        xs_a[k] = s.state.x
+        fm_a[k] = -m.hand_force_on_device(t)      # force of the master on its environment (the hand)
+        fs_a[k] = s.contact_force(t)
+        out_m = m.step(k, peer_for_m)
+        out_s = s.step(k, peer_for_s)
+        ms_in, sm_in = [out_m], [out_s]
+        um_a[k], us_a[k] = m.u, s.u
+        fsh_a[k], fmh_a[k] = s.f_hat, m.f_hat
+        mode_a[k] = out_s.mode
+        a1, a2 = r_s.age(k), r_m.age(k)
+        ages[k] = -1 if a1 is None else a1
+        agem[k] = -1 if a2 is None else a2
+    return rec
+
+
+def metrics(sc: BilateralScenario, rec: dict[str, np.ndarray]) -> tuple[dict, dict]:
+    """The bilateral issue's metrics and their units, from the true signals."""
+    t, xm, xs, fm, fs = rec["t"], rec["x_m"], rec["x_s"], rec["f_m"], rec["f_s"]
+    ep = xs - sc.alpha * xm
+    ef = fm + sc.beta * fs
+    finite = all(np.all(np.isfinite(v)) for v in rec.values())
+    bounded = finite and np.max(np.abs(xm)) < 100 and np.max(np.abs(xs)) < 100 and np.max(np.abs(fs)) < 10 \
+        and np.max(np.abs(fm)) < 10
+    contact = fs > 1e-6
+    # contact intervals
+    edges = np.flatnonzero(np.diff(contact.astype(np.int8)))
+    starts = list(edges[~contact[edges]] + 1) if len(edges) else []
+    if contact[0]:
+        starts = [0] + starts
+    ends = list(edges[contact[edges]] + 1) if len(edges) else []
+    if contact[-1]:
+        ends = ends + [len(t)]
+    intervals = list(zip(starts, ends))
+    steady = first_overshoot = 0.0
+    if intervals:
+        longest = max(intervals, key=lambda ab: ab[1] - ab[0])
+        a, b = longest
+        steady = float(np.mean(fs[a + (b - a) // 2:b]))
+        fa, fb = intervals[0]
+        if steady > 0:
+            first_overshoot = float(np.max(fs[fa:fb]) / steady - 1.0)
+    h0, h1 = sc.hold_window_s
+    hold = (t >= h0) & (t <= h1)
+    reentries = int(np.count_nonzero(np.diff(contact[hold].astype(np.int8)) == 1)) if hold.any() else 0
+    f_hold = fs[hold & contact]
+    ptp_ok = True
+    if f_hold.size and np.mean(f_hold) > 0:
+        ptp_ok = bool(np.ptp(f_hold) < 0.5 * np.mean(f_hold))
+    free = ~contact
+    mvals = {
+        "rms_position_error": float(np.sqrt(np.mean(ep ** 2))) if finite else math.inf,
+        "max_position_error": float(np.max(np.abs(ep))) if finite else math.inf,
+        "rms_force_error": float(np.sqrt(np.mean(ef ** 2))) if finite else math.inf,
+        "peak_slave_force": float(np.max(np.abs(fs))) if finite else math.inf,
+        "force_limit": sc.slave.force_limit,
+        "steady_contact_force": steady,
+        "first_contact_overshoot": first_overshoot,
+        "free_motion_drag": float(np.sqrt(np.mean(fm[free] ** 2))) if free.any() and finite else 0.0,
+        "contact_reentries_in_hold": reentries,
+        "stable": bool(bounded and reentries <= 2 and ptp_ok),
+    }
+    units = {"rms_position_error": "rad", "max_position_error": "rad", "rms_force_error": "N·m",
+             "peak_slave_force": "N·m", "force_limit": "N·m", "steady_contact_force": "N·m",
+             "first_contact_overshoot": "1", "free_motion_drag": "N·m", "contact_reentries_in_hold": "1",
+             "stable": "bool"}
+    return mvals, units

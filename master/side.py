@@ -1,0 +1,86 @@
+"""The master side: the operator's hand, the master device (RE-40), its sensors and its bilateral law.
+
+``MasterSide.step(tick, peer)`` is one read -> update -> write cycle without I/O: it takes the newest slave
+sample received (or None before the first), measures, runs the law, advances the plant over one tick with
+the input it applied and returns the sample to send. The same object runs in lockstep (experiments/lockstep)
+and, later, inside a real-time process.
+
+Forces are on each side's environment: the master's environment is the operator's hand, so the force the
+operator feels from the device is ``-F_m`` and the bilateral goal is ``F_m = -beta F_s`` (5.8).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+from common.bilateral import MasterForceLaw, PeerSample, TaskLaw, TaskParams
+from common.environment import HandParams, evaluate
+from common.observers import ForceObserver, ObserverParams, ObserverState
+from common.params import Params, param
+from common.plants import DCMotorParams, PlantState, dc_motor
+from common.sensors import Encoder, EncoderParams
+from common.smc import SMFCParams
+
+
+@dataclasses.dataclass(frozen=True)
+class MasterParams(Params):
+    """Everything on the master's side."""
+
+    plant: DCMotorParams = param(factory=DCMotorParams, help="the master device (RE-40, Table A.1)")
+    encoder: EncoderParams = param(factory=EncoderParams, help="the master's encoder")
+    observer: ObserverParams = param(factory=ObserverParams, help="external torque observer (3.34-3.35)")
+    hand: HandParams = param(factory=HandParams, help="the operator's hand and what it intends")
+    force_law: SMFCParams = param(factory=lambda: SMFCParams(d_per_s=300.0, damping_estimate=0.5, lam=1.0,
+                                                             sigma_dot_cutoff_rad_s=300.0),
+                                  help="SMFC tracking -beta F_s (architectures a, b)")
+
+
+class MasterSide:
+    def __init__(self, p: MasterParams, arch: str, dt_s: float, beta: float = 1.0,
+                 task: TaskLaw | None = None):
+        self.p = p
+        self.arch = arch
+        self.dt = dt_s
+        mp = p.plant
+        self.plant = dc_motor(mp, dt_s, p.hand.stiffness, p.hand.damping)
+        self.state = PlantState()
+        self.encoder = Encoder(p.encoder)
+        self.observer = ForceObserver(p.observer, mp.inertia_kgm2, mp.viscous_nms_per_rad,
+                                      mp.torque_constant_nm_per_a, dt_s)
+        self.obs_state = ObserverState()
+        if arch in ("a", "b"):
+            self.law = MasterForceLaw(p.force_law, mp.inertia_kgm2, mp.torque_constant_nm_per_a, dt_s,
+                                      -mp.current_limit_a, mp.current_limit_a, beta)
+        elif arch == "c":
+            if task is None:
+                raise ValueError("architecture c needs the task law")
+            self.law = task
+        else:
+            raise ValueError(f"unknown architecture {arch!r}")
+        self.law_state = self.law.new_state()
+        self.u = 0.0
+        self.f_hat = 0.0
+        self.x_meas = 0.0
+        self.seq = 0
+
+    def hand_force_on_device(self, t: float) -> float:
+        """True force of the hand on the device (N·m): what the operator pushes with."""
+        h = self.p.hand
+        xh, vh = evaluate(h.intent, t)
+        return h.stiffness * (xh - self.state.x) + h.damping * (vh - self.state.v)
+
+    def step(self, tick: int, peer: PeerSample | None) -> PeerSample:
+        t = tick * self.dt
+        x_meas = self.encoder.read(self.state.x)
+        f_hat = self.observer.step(self.obs_state, x_meas, self.u)
+        if self.arch == "c":
+            xs, fs = (peer.position, peer.force) if peer is not None else (0.0, 0.0)
+            u = self.law.step(self.law_state, [x_meas, xs], [f_hat, fs])
+        else:
+            fs = peer.force if peer is not None else 0.0
+            u = self.law.step(self.law_state, f_hat, fs)
+        xh, vh = evaluate(self.p.hand.intent, t)
+        self.u = self.plant.step(self.state, u, 0.0, xh, vh)
+        self.f_hat, self.x_meas = f_hat, x_meas
+        self.seq += 1
+        return PeerSample(self.seq, tick, x_meas, 0.0, f_hat)
