@@ -208,15 +208,12 @@ class ContactPlant:
 
     def contact_force(self, state: PlantState, xw1: float = 0.0, vw1: float = 0.0, xw2: float = 0.0,
                       vw2: float = 0.0) -> float:
-        """Force on the environment (eq. 3.4 sign) of the walls in contact, at the current state."""
+        """Force on the environment (eq. 3.4 sign) of the walls the state penetrates (penetration > 0)."""
         f = 0.0
-        c1, c2 = state.contact
-        if c1:
-            w = self.walls[0]
-            f += w.stiffness * (state.x - xw1) + w.damping * (state.v - vw1)
-        if c2:
-            w = self.walls[1]
-            f += w.stiffness * (state.x - xw2) + w.damping * (state.v - vw2)
+        x, v = state.x, state.v
+        for w, xw, vw in zip(self.walls, (xw1, xw2), (vw1, vw2)):
+            if w.side * (x - xw) > 0.0:
+                f += w.stiffness * (x - xw) + w.damping * (v - vw)
         return f
 
     def _advance(self, key, z: np.ndarray, tau: float) -> np.ndarray:
