@@ -385,6 +385,11 @@ class SMPEEParams(Params):
     margin_gain: float = param(0.2, unit="rad/(N·m) or m/N",
                                help="k_b: cap |e| <= k_b (F_lim - |F_hat|) on the side of each limit "
                                     "(0 = off); k_b K_e about 0.4 removes first-contact overshoot", min=0.0)
+    margin_mode: str = param("always", help="always: e <= k_b (F_lim - F_hat) everywhere (it also caps the "
+                                            "error in free space, where it removes the SMPC's damping); "
+                                            "loaded: e <= k_b (F_lim - F_hat) F_lim / F_hat, the same near the "
+                                            "limit but inactive while the side is unloaded",
+                             choices=("always", "loaded"))
 
 
 @dataclasses.dataclass(frozen=True)
@@ -428,6 +433,7 @@ class SMHC:
         self.a = lowpass_coeff(est.sigma_dot_cutoff_rad_s, dt_s)
         self.dt = dt_s
         self.kb = est.margin_gain
+        self.loaded_only = est.margin_mode == "loaded"
 
     def new_state(self, u0: float = 0.0) -> SMHCState:
         return SMHCState(u0)
@@ -443,9 +449,11 @@ class SMHC:
         a, dt, d, inv = self.a, self.dt, self.d, self.inv
         dsp = a * st.dsig_pos + (1.0 - a) * (sp - st.sig_pos) / dt
         dsn = a * st.dsig_neg + (1.0 - a) * (sn - st.sig_neg) / dt
-        # (4.12) with '+': force on the environment grows with the position error
-        ep = st.e_pos + inv * (dsp + d * sp)
-        en = st.e_neg + inv * (dsn + d * sn)
+        # (4.12) with '+': force on the environment grows with the position error. An estimator that was not in
+        # charge last step starts from the actual error of this step (it follows e_p while not selected), so
+        # a fast-growing error in free space is never mistaken for a force limit.
+        ep = (st.e_pos if st.mode == MODE_FORCE_POS else e_p) + inv * (dsp + d * sp)
+        en = (st.e_neg if st.mode == MODE_FORCE_NEG else e_p) + inv * (dsn + d * sn)
         # Section 4.3 made safe: a signed clip of the actual error between the two estimates
         e = e_p
         mode = MODE_POSITION
@@ -455,8 +463,12 @@ class SMHC:
             e, mode = en, MODE_FORCE_NEG
         kb = self.kb
         if kb > 0.0:
-            cap_hi = kb * (f_lim_pos - f_hat)
-            cap_lo = kb * (f_lim_neg - f_hat)
+            if self.loaded_only:
+                cap_hi = kb * (f_lim_pos - f_hat) * (f_lim_pos / f_hat) if f_hat > 0.0 else math.inf
+                cap_lo = kb * (f_lim_neg - f_hat) * (f_lim_neg / f_hat) if f_hat < 0.0 else -math.inf
+            else:
+                cap_hi = kb * (f_lim_pos - f_hat)
+                cap_lo = kb * (f_lim_neg - f_hat)
             if e > cap_hi:
                 e, mode = cap_hi, MODE_FORCE_POS
             elif e < cap_lo:

@@ -7,8 +7,8 @@ a sample sent at tick k at tick k+1).
 
 Metrics (all from true signals, SI units; see :func:`metrics`):
 ``rms_position_error`` / ``max_position_error`` (x_s - alpha x_m), ``rms_force_error`` (F_m + beta F_s),
-``peak_slave_force``, ``force_limit``, ``steady_contact_force`` (mean over the last half of the longest contact
-interval), ``first_contact_overshoot`` (peak of the first contact interval over the steady force, minus 1),
+``peak_slave_force``, ``force_limit``, ``steady_contact_force`` (mean contact force over the hold window
+``hold_window_s``), ``first_contact_overshoot`` (peak of the first contact interval over the steady force, minus 1),
 ``free_motion_drag`` (RMS force felt while the slave touches nothing) and ``stable``.
 
 ``stable`` is True when every recorded signal stays finite and below its bound (|x| < 100 rad, |F| < 10 N·m)
@@ -135,18 +135,15 @@ def metrics(sc: BilateralScenario, rec: dict[str, np.ndarray]) -> tuple[dict, di
     if contact[-1]:
         ends = ends + [len(t)]
     intervals = list(zip(starts, ends))
-    steady = first_overshoot = 0.0
-    if intervals:
-        longest = max(intervals, key=lambda ab: ab[1] - ab[0])
-        a, b = longest
-        steady = float(np.mean(fs[a + (b - a) // 2:b]))
-        fa, fb = intervals[0]
-        if steady > 0:
-            first_overshoot = float(np.max(fs[fa:fb]) / steady - 1.0)
     h0, h1 = sc.hold_window_s
     hold = (t >= h0) & (t <= h1)
-    reentries = int(np.count_nonzero(np.diff(contact[hold].astype(np.int8)) == 1)) if hold.any() else 0
     f_hold = fs[hold & contact]
+    steady = float(np.mean(f_hold)) if f_hold.size else 0.0
+    first_overshoot = 0.0
+    if intervals and steady > 0:
+        fa, fb = intervals[0]
+        first_overshoot = float(np.max(fs[fa:fb]) / steady - 1.0)
+    reentries = int(np.count_nonzero(np.diff(contact[hold].astype(np.int8)) == 1)) if hold.any() else 0
     ptp_ok = True
     if f_hold.size and np.mean(f_hold) > 0:
         ptp_ok = bool(np.ptp(f_hold) < 0.5 * np.mean(f_hold))

@@ -16,7 +16,11 @@ from common.plants import DCMotorParams, PlantState, dc_motor
 from common.sensors import Encoder, EncoderParams
 from common.smc import SMHCParams, SMPCParams, SMPEEParams, SlopeParams
 
-_PC = SMPCParams(c_per_s=60.0, slope=SlopeParams(d0_per_s=100.0), lam=0.03, deriv_cutoff_rad_s=400.0)
+# SMPC gains for the RE-40 with its 2000-count encoder (tuned on the default sweep scenario, see README):
+# stiffer for pure position tracking (architecture a); softer inside the hybrid cascade, whose force loop
+# runs through the position loop and limit-cycles with the stiffer set.
+_PC = SMPCParams(c_per_s=100.0, slope=SlopeParams(d0_per_s=150.0), lam=0.03, deriv_cutoff_rad_s=400.0)
+_PC_HYBRID = SMPCParams(c_per_s=60.0, slope=SlopeParams(d0_per_s=100.0), lam=0.03, deriv_cutoff_rad_s=400.0)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -30,8 +34,8 @@ class SlaveParams(Params):
     force_limit: float = param(0.03, unit="N·m", help="the reflex's contact force limit (architecture b)",
                                min=0.0, min_exclusive=True)
     position_law: SMPCParams = param(factory=lambda: _PC, help="SMPC tracking alpha x_m (architecture a)")
-    hybrid: SMHCParams = param(factory=lambda: SMHCParams(position=_PC, estimator=SMPEEParams(
-        d_per_s=2000.0, stiffness_estimate=200.0, margin_gain=0.2)), help="the SMHC reflex (architecture b)")
+    hybrid: SMHCParams = param(factory=lambda: SMHCParams(position=_PC_HYBRID, estimator=SMPEEParams(
+        d_per_s=2000.0, stiffness_estimate=200.0, margin_gain=0.2, margin_mode="loaded")), help="the SMHC reflex (architecture b)")
 
 
 class SlaveSide:
