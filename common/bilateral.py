@@ -86,8 +86,8 @@ class SlaveHybridLaw:
 class TaskParams(Params):
     """Task-based decentralised bilateral control (5.10)-(5.43)."""
 
-    c_per_s: float = param(60.0, unit="1/s", help="C_x of the position task (5.18)", min=0.0)
-    d_x_per_s: float = param(100.0, unit="1/s", help="D_t entry of the position task(s)", min=0.0)
+    c_per_s: float = param(100.0, unit="1/s", help="C_x of the position task (5.18)", min=0.0)
+    d_x_per_s: float = param(150.0, unit="1/s", help="D_t entry of the position task(s)", min=0.0)
     d_f_per_s: float = param(300.0, unit="1/s", help="D_t entry of the force task", min=0.0)
     lam_x: float = param(0.03, unit="1", help="scale on the position rows of the update", min=0.0,
                          min_exclusive=True)
@@ -95,10 +95,19 @@ class TaskParams(Params):
                          min_exclusive=True)
     deriv_cutoff_rad_s: float = param(400.0, unit="rad/s", help="low-pass on the task error derivatives",
                                       min=0.0)
+    c_delayed_per_s: float = param(60.0, unit="1/s", help="C_x used when the peer's data is old (see "
+                                                         "age_scale_ms)", min=0.0)
+    d_x_delayed_per_s: float = param(100.0, unit="1/s", help="position-task D used when the peer's data is old",
+                                     min=0.0)
+    age_scale_ms: float = param(1.0, unit="ms",
+                                help="delay-aware softening (beyond the thesis, which does not treat delay here): "
+                                     "C and D of the position task blend from the fresh to the delayed values "
+                                     "with weight 1/(1 + age/age_scale) on the fresh ones, age the peer data's "
+                                     "smoothed age beyond one tick; 0 = always the fresh values", min=0.0)
 
 
 class TaskState:
-    __slots__ = ("u", "sig", "dsig", "ex", "dex", "started")
+    __slots__ = ("u", "sig", "dsig", "ex", "dex", "started", "age")
 
     def __init__(self, n: int):
         self.u = [0.0] * n
@@ -107,6 +116,7 @@ class TaskState:
         self.ex = [0.0] * (n - 1)
         self.dex = [0.0] * (n - 1)
         self.started = False
+        self.age = 0.0
 
 
 class TaskLaw:
@@ -141,21 +151,30 @@ class TaskLaw:
         self.bt = bt
         inv = np.linalg.inv(bt)
         lam = np.array([p.lam_x] * (n - 1) + [p.lam_f])
-        d = [p.d_x_per_s] * (n - 1) + [p.d_f_per_s]
         # only this peer's row of lambda B_t^{-1} is needed: u_me += -row . (sigma_dot + D sigma)
         self.row = [float(v) for v in (inv * lam[None, :])[me]]
         self.rows = (inv * lam[None, :]).tolist()
-        self.d = d
+        self.d_x, self.d_f = p.d_x_per_s, p.d_f_per_s
         self.c = p.c_per_s
+        self.c_slow, self.d_x_slow = p.c_delayed_per_s, p.d_x_delayed_per_s
         self.a = lowpass_coeff(p.deriv_cutoff_rad_s, dt_s)
         self.u_limits = [tuple(map(float, lim)) for lim in u_limits]
+        self.age_scale_ticks = p.age_scale_ms * 1e-3 / dt_s
+        self.age_a = math.exp(-dt_s / 0.05)   # 50 ms smoothing of the data age
 
     def new_state(self) -> TaskState:
         return TaskState(self.n)
 
-    def step(self, st: TaskState, x, f, u_applied_prev: float | None = None) -> float:
-        """``x[i]``, ``f[i]``: positions and forces of every peer (own fresh, others as last received)."""
+    def step(self, st: TaskState, x, f, u_applied_prev: float | None = None, age_ticks: float = 0.0) -> float:
+        """``x[i]``, ``f[i]``: positions and forces of every peer (own fresh, others as last received);
+        ``age_ticks``: how old the oldest peer data is (ticks since it was sent)."""
         n, a, dt = self.n, self.a, self.dt
+        c, dx = self.c, self.d_x
+        if self.age_scale_ticks > 0.0:
+            st.age = self.age_a * st.age + (1.0 - self.age_a) * max(age_ticks - 1.0, 0.0)
+            w = 1.0 / (1.0 + st.age / self.age_scale_ticks)
+            c = self.c_slow + w * (c - self.c_slow)
+            dx = self.d_x_slow + w * (dx - self.d_x_slow)
         x0 = x[0]
         sig = [0.0] * n
         for i in range(1, n):
@@ -164,7 +183,7 @@ class TaskLaw:
                 st.ex[i - 1] = e
             de = a * st.dex[i - 1] + (1.0 - a) * (e - st.ex[i - 1]) / dt
             st.ex[i - 1], st.dex[i - 1] = e, de
-            sig[i - 1] = self.c * e + de
+            sig[i - 1] = c * e + de
         fs = f[0]
         for j in range(1, n):
             fs += self.betas[j] * f[j]
@@ -177,7 +196,7 @@ class TaskLaw:
             ds = a * st.dsig[k] + (1.0 - a) * (sig[k] - st.sig[k]) / dt if k == n - 1 else \
                 (sig[k] - st.sig[k]) / dt
             st.dsig[k] = ds
-            incr += self.row[k] * (ds + self.d[k] * sig[k])
+            incr += self.row[k] * (ds + (dx if k < n - 1 else self.d_f) * sig[k])
         st.sig = sig
         me = self.me
         u_prev = st.u[me] if u_applied_prev is None else u_applied_prev

@@ -12,8 +12,9 @@ Metrics (all from true signals, SI units; see :func:`metrics`):
 ``free_motion_drag`` (RMS force felt while the slave touches nothing) and ``stable``.
 
 ``stable`` is True when every recorded signal stays finite and below its bound (|x| < 100 rad, |F| < 10 N·m)
-and there is no contact limit cycle: within the hold window (``hold_window_s``) the slave leaves and
-re-enters contact at most twice, and the contact force's peak-to-peak there stays below 50 % of its mean.
+and there is no contact limit cycle: within the hold window (``hold_window_s``, shifted by the master-to-slave
+delay, since that is when the slave sees the operator hold) the slave leaves and re-enters contact at most
+twice, and the contact force's peak-to-peak there stays below 50 % of its mean.
 """
 
 from __future__ import annotations
@@ -135,7 +136,9 @@ def metrics(sc: BilateralScenario, rec: dict[str, np.ndarray]) -> tuple[dict, di
     if contact[-1]:
         ends = ends + [len(t)]
     intervals = list(zip(starts, ends))
-    h0, h1 = sc.hold_window_s
+    # the slave sees the operator's hold one link delay later
+    shift = sc.to_slave.delay_ticks * sc.dt_s
+    h0, h1 = sc.hold_window_s[0] + shift, sc.hold_window_s[1] + shift
     hold = (t >= h0) & (t <= h1)
     f_hold = fs[hold & contact]
     steady = float(np.mean(f_hold)) if f_hold.size else 0.0

@@ -75,7 +75,8 @@ class MasterSide:
         f_hat = self.observer.step(self.obs_state, x_meas, self.u)
         if self.arch == "c":
             xs, fs = (peer.position, peer.force) if peer is not None else (0.0, 0.0)
-            u = self.law.step(self.law_state, [x_meas, xs], [f_hat, fs])
+            age = tick - peer.sent_tick if peer is not None else 0
+            u = self.law.step(self.law_state, [x_meas, xs], [f_hat, fs], None, age)
         else:
             fs = peer.force if peer is not None else 0.0
             u = self.law.step(self.law_state, f_hat, fs)

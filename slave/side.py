@@ -90,7 +90,8 @@ class SlaveSide:
             mode = self.law_state.mode
         else:
             fm = peer.force if peer is not None else 0.0
-            u = self.law.step(self.law_state, [xm, x_meas], [fm, f_hat])
+            age = tick - peer.sent_tick if peer is not None else 0
+            u = self.law.step(self.law_state, [xm, x_meas], [fm, f_hat], None, age)
             mode = 0
         xw, vw = self.wall_at(t)
         self.u = self.plant.step(self.state, u, 0.0, 0.0, 0.0, xw, vw)
