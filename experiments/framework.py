@@ -81,6 +81,8 @@ EXPERIMENT_MODULES: tuple[str, ...] = (
     "experiments.ch3_re40",
     "experiments.ch4",
     "experiments.ch5",
+    "experiments.ch5_scaled",
+    "experiments.multilateral",
 )
 
 #: Keys whose values may differ between two runs of the same scenario (removed before comparing).
