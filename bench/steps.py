@@ -39,13 +39,9 @@ from common.smc import (SMFC, SMHC, SMMRC, SMPC, SMFCParams, SMFCState, SMHCPara
 DT = 1e-4
 PERIOD = 20000  # length of the precomputed reference tables (2 s), indexed modulo
 
-# PEA gains: the tuned values of experiments/pea_presets.py (copied, so the bench does not depend on the
-# experiments package; they only need to be realistic, the cost does not depend on them).
-PEA_SMPC = SMPCParams(c_per_s=5.0e4, slope=SlopeParams(kind="none", d0_per_s=5.0e4), lam=1.0,
-                      deriv_cutoff_rad_s=3000.0)
-PEA_SMMRC = SMMRCParams(c_per_s=3.0e9, d_per_s=1.0e5, lam=1.0, deriv_cutoff_rad_s=3000.0,
-                        use_contact_force=True, limit_v=60.0)
-PEA_SMFC = SMFCParams(d_per_s=2000.0, damping_estimate=1.0, lam=1.0, sigma_dot_cutoff_rad_s=0.0)
+# PEA gains: the tuned presets the experiments use (the cost does not depend on the values).
+from experiments.pea_presets import PEA_SMFC, PEA_SMMRC, PEA_SMPC  # noqa: E402
+
 PEA_WALL_K = 2.0e6
 
 
