@@ -160,7 +160,8 @@ def test_load_all_skips_missing_and_propagates_inner_import_error(tmp_path, monk
 
 def test_default_modules_list():
     assert framework.EXPERIMENT_MODULES == ("experiments.ch3_pea", "experiments.ch3_re40", "experiments.ch4",
-                                            "experiments.ch5")
+                                            "experiments.ch5", "experiments.ch5_scaled",
+                                            "experiments.multilateral")
 
 
 # --------------------------------------------------------------------------- run_experiment
