@@ -11,6 +11,7 @@ The same metadata drives ``teleop scenario keys`` (the generated key reference) 
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 import types
 import typing
@@ -51,9 +52,13 @@ def param(
     return dataclasses.field(default=default, metadata=meta)
 
 
+@functools.lru_cache(maxsize=None)
+def _hints(cls: type) -> dict:
+    return typing.get_type_hints(cls)
+
+
 def _type_of(cls: type, name: str) -> Any:
-    hints = typing.get_type_hints(cls)
-    return hints[name]
+    return _hints(cls)[name]
 
 
 def _check_scalar(where: str, value: Any, tp: Any, meta: dict) -> Any:

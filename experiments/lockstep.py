@@ -8,13 +8,20 @@ a sample sent at tick k at tick k+1).
 Metrics (all from true signals, SI units; see :func:`metrics`):
 ``rms_position_error`` / ``max_position_error`` (x_s - alpha x_m), ``rms_force_error`` (F_m + beta F_s),
 ``peak_slave_force``, ``force_limit``, ``steady_contact_force`` (mean contact force over the hold window
-``hold_window_s``), ``first_contact_overshoot`` (peak of the first contact interval over the steady force, minus 1),
-``free_motion_drag`` (RMS force felt while the slave touches nothing) and ``stable``.
+``hold_window_s``), ``first_contact_overshoot`` (peak of the first contact interval lasting 20 ms or more
+over the steady force, minus 1),
+``free_motion_drag`` (RMS force felt while the slave touches nothing), ``stable`` and ``reflected_stiffness``
+(``alpha beta K_e``, the wall stiffness the operator feels through the scalings (5.7)-(5.8), N·m/rad).
 
-``stable`` is True when every recorded signal stays finite and below its bound (|x| < 100 rad, |F| < 10 N·m)
+A PEA slave (``slave.plant_kind = "pea"``, Sections 5.4.1/5.5.5) has its position in m and force in N (the
+master's stay in rad and N·m; alpha in m/rad, beta in N·m/N); the slave's metrics carry those units.
+
+``stable`` is True when every recorded signal stays finite and below its bound (|x| < 100 rad, |F| < 10 N·m;
+a PEA slave |x_s| < 0.1 mm, |F_s| < 100 N)
 and there is no contact limit cycle: within the hold window (``hold_window_s``, shifted by the master-to-slave
 delay, since that is when the slave sees the operator hold) the slave leaves and re-enters contact at most
-twice, and the contact force's peak-to-peak there stays below 50 % of its mean.
+twice, and the contact force's peak-to-peak there stays below 50 % of its mean. A run shorter than the hold
+window is judged on its second half.
 """
 
 from __future__ import annotations
@@ -33,6 +40,11 @@ from master.side import MasterParams, MasterSide
 from slave.side import SlaveParams, SlaveSide
 
 ARCHS = ("a", "b", "c")
+
+#: 'stable' bounds for a PEA slave (SI): beyond the PEA's stroke (T_em 150 V / k = 73 um) and far beyond
+#: any force the scaled experiments reach (the RE-40 slave keeps |x| < 100 rad, |F| < 10 N·m).
+PEA_POSITION_BOUND_M = 1e-4
+PEA_FORCE_BOUND_N = 100.0
 
 
 def _push_hold_retract() -> HandParams:
@@ -66,10 +78,25 @@ class BilateralScenario(Params):
     def check(self) -> None:
         if len(self.hold_window_s) != 2 or not self.hold_window_s[0] < self.hold_window_s[1]:
             raise ConfigError("BilateralScenario.hold_window_s: must be (start, end) with start < end")
+        if self.duration_s < self.dt_s:
+            raise ConfigError(f"BilateralScenario.duration_s ({self.duration_s} s) is shorter than one tick "
+                              f"({self.dt_s} s)")
+        for name in ("to_slave", "to_master"):
+            lp = getattr(self, name)
+            if abs(lp.dt_s - self.dt_s) > 1e-15:
+                raise ConfigError(f"BilateralScenario.{name}.dt_s ({lp.dt_s} s) must equal dt_s ({self.dt_s} s): "
+                                  f"the link is stepped once per control tick")
 
 
 def _task_law(sc: BilateralScenario, me: int) -> TaskLaw:
-    mp, sp = sc.master.plant, sc.slave.plant
+    mp = sc.master.plant
+    if sc.slave.plant_kind == "pea":
+        # the PEA slave: its nominal mass and T_em, its voltage range and its environment's damping estimate
+        ms, gs, lo, hi = sc.slave.law_plant()
+        return TaskLaw(sc.task, me, [mp.inertia_kgm2, ms], [mp.torque_constant_nm_per_a, gs],
+                       [sc.task_damping_estimate, sc.slave.pea_task_damping_estimate], [1.0, sc.alpha],
+                       [1.0, sc.beta], sc.dt_s, [(-mp.current_limit_a, mp.current_limit_a), (lo, hi)])
+    sp = sc.slave.plant
     return TaskLaw(sc.task, me, [mp.inertia_kgm2, sp.inertia_kgm2],
                    [mp.torque_constant_nm_per_a, sp.torque_constant_nm_per_a],
                    [sc.task_damping_estimate] * 2, [1.0, sc.alpha], [1.0, sc.beta], sc.dt_s,
@@ -79,13 +106,10 @@ def _task_law(sc: BilateralScenario, me: int) -> TaskLaw:
 def run(sc: BilateralScenario) -> dict[str, np.ndarray]:
     """Run the scenario; return the recorded true signals (one row per tick)."""
     dt = sc.dt_s
-    for lp, name in ((sc.to_slave, "to_slave"), (sc.to_master, "to_master")):
-        if abs(lp.dt_s - dt) > 1e-15:
-            raise ConfigError(f"{name}.dt_s ({lp.dt_s}) must equal dt_s ({dt})")
     task_m = _task_law(sc, 0) if sc.arch == "c" else None
     task_s = _task_law(sc, 1) if sc.arch == "c" else None
     m = MasterSide(sc.master, sc.arch, dt, sc.beta, task_m)
-    s = SlaveSide(sc.slave, sc.arch, dt, sc.alpha, task_s)
+    s = SlaveSide(sc.slave, sc.arch, dt, sc.alpha, task_s, seed=sc.seed)   # seed: the PEA's sensor noise
     l_ms = Link(sc.to_slave, seed=2 * sc.seed)
     l_sm = Link(sc.to_master, seed=2 * sc.seed + 1)
     r_s, r_m = Receiver(), Receiver()          # the slave's receiver of master samples, and vice versa
@@ -124,8 +148,10 @@ def metrics(sc: BilateralScenario, rec: dict[str, np.ndarray]) -> tuple[dict, di
     ep = xs - sc.alpha * xm
     ef = fm + sc.beta * fs
     finite = all(np.all(np.isfinite(v)) for v in rec.values())
-    bounded = finite and np.max(np.abs(xm)) < 100 and np.max(np.abs(xs)) < 100 and np.max(np.abs(fs)) < 10 \
-        and np.max(np.abs(fm)) < 10
+    pea = sc.slave.plant_kind == "pea"
+    x_s_bound, f_s_bound = (PEA_POSITION_BOUND_M, PEA_FORCE_BOUND_N) if pea else (100.0, 10.0)
+    bounded = finite and np.max(np.abs(xm)) < 100 and np.max(np.abs(xs)) < x_s_bound \
+        and np.max(np.abs(fs)) < f_s_bound and np.max(np.abs(fm)) < 10
     contact = fs > 1e-6
     # contact intervals
     edges = np.flatnonzero(np.diff(contact.astype(np.int8)))
@@ -140,11 +166,14 @@ def metrics(sc: BilateralScenario, rec: dict[str, np.ndarray]) -> tuple[dict, di
     shift = sc.to_slave.delay_ticks * sc.dt_s
     h0, h1 = sc.hold_window_s[0] + shift, sc.hold_window_s[1] + shift
     hold = (t >= h0) & (t <= h1)
+    if not hold.any():      # a run shorter than the hold window: judge its second half instead
+        hold = t >= 0.5 * t[-1]
     f_hold = fs[hold & contact]
     steady = float(np.mean(f_hold)) if f_hold.size else 0.0
     first_overshoot = 0.0
-    if intervals and steady > 0:
-        fa, fb = intervals[0]
+    real = [ab for ab in intervals if (ab[1] - ab[0]) * sc.dt_s >= 0.02]   # ignore grazes shorter than 20 ms
+    if real and steady > 0:
+        fa, fb = real[0]
         first_overshoot = float(np.max(fs[fa:fb]) / steady - 1.0)
     reentries = int(np.count_nonzero(np.diff(contact[hold].astype(np.int8)) == 1)) if hold.any() else 0
     ptp_ok = True
@@ -159,12 +188,14 @@ def metrics(sc: BilateralScenario, rec: dict[str, np.ndarray]) -> tuple[dict, di
         "force_limit": sc.slave.force_limit,
         "steady_contact_force": steady,
         "first_contact_overshoot": first_overshoot,
-        "free_motion_drag": float(np.sqrt(np.mean(fm[free] ** 2))) if free.any() and finite else 0.0,
+        "free_motion_drag": (float(np.sqrt(np.mean(fm[free] ** 2))) if free.any() else 0.0) if finite else math.inf,
         "contact_reentries_in_hold": reentries,
         "stable": bool(bounded and reentries <= 2 and ptp_ok),
+        "reflected_stiffness": sc.alpha * sc.beta * sc.slave.wall.stiffness,
     }
-    units = {"rms_position_error": "rad", "max_position_error": "rad", "rms_force_error": "N·m",
-             "peak_slave_force": "N·m", "force_limit": "N·m", "steady_contact_force": "N·m",
+    xu, fu = ("m", "N") if pea else ("rad", "N·m")
+    units = {"rms_position_error": xu, "max_position_error": xu, "rms_force_error": "N·m",
+             "peak_slave_force": fu, "force_limit": fu, "steady_contact_force": fu,
              "first_contact_overshoot": "1", "free_motion_drag": "N·m", "contact_reentries_in_hold": "1",
-             "stable": "bool"}
+             "stable": "bool", "reflected_stiffness": "N·m/rad"}
     return mvals, units

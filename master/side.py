@@ -69,6 +69,11 @@ class MasterSide:
         xh, vh = evaluate(h.intent, t)
         return h.stiffness * (xh - self.state.x) + h.damping * (vh - self.state.v)
 
+    def hold_step(self, tick: int) -> None:
+        """A tick the loop missed (overrun): the plant moves on with the held current, as hardware would."""
+        xh, vh = evaluate(self.p.hand.intent, tick * self.dt)
+        self.plant.step(self.state, self.u, 0.0, xh, vh)
+
     def step(self, tick: int, peer: PeerSample | None) -> PeerSample:
         t = tick * self.dt
         x_meas = self.encoder.read(self.state.x)

@@ -5,6 +5,7 @@
     teleop scenario keys [NAME]
     teleop scenario show NAME [--scenario FILE.toml] [--set KEY=VALUE ...]
     teleop demo [--out DIR]
+    teleop sweep [--arch a,b,c] [--delay-ms 0,1,...] [--loss 0,0.1,0.3] [--workers N] [--out DIR] ...
     teleop --version
 
 Exit codes: 0 success (for runs: every claim passed), 1 a claim failed, 2 a usage or configuration
@@ -18,6 +19,7 @@ from __future__ import annotations
 
 import argparse
 import importlib.metadata
+import json
 import os
 import sys
 import textwrap
@@ -266,10 +268,161 @@ def _add_demo(sub: argparse._SubParsersAction) -> None:
 
 
 # ----------------------------------------------------------------------------------------------------
+# teleop sweep
+
+
+def _csv_list(text: str, flag: str, conv: Callable[[str], object]) -> list:
+    items = [t.strip() for t in str(text).split(",")]
+    if not any(items):
+        raise ConfigError(f"{flag}: expected a comma-separated list, got {text!r}")
+    out = []
+    for t in items:
+        if not t:
+            raise ConfigError(f"{flag}: empty item in {text!r}")
+        try:
+            out.append(conv(t))
+        except ValueError:
+            raise ConfigError(f"{flag}: {t!r} is not a number") from None
+    return out
+
+
+def _finite(t: str) -> float:
+    v = float(t)
+    if v != v or v in (float("inf"), float("-inf")):
+        raise ValueError(t)
+    return v
+
+
+def _cmd_sweep(args: argparse.Namespace) -> int:
+    from common.config import apply_overrides, load_toml, merge
+    from experiments import sweep
+    from experiments.lockstep import ARCHS, BilateralScenario
+
+    if args.keys:
+        from common.config import key_reference
+
+        print("scenario keys of teleop sweep (BilateralScenario); set them with --set KEY=VALUE or a TOML "
+              "file; per grid point the sweep sets arch, seed, to_slave/to_master.delay_ms and .loss_prob")
+        print()
+        print(key_reference(BilateralScenario), end="")
+        return 0
+    archs = [a.strip() for a in str(args.arch).split(",")]
+    for a in archs:
+        if a not in ARCHS:
+            raise ConfigError(f"--arch: {a!r} is not an architecture; choose from {', '.join(ARCHS)}")
+    delays = _csv_list(args.delay_ms, "--delay-ms", _finite)
+    for d in delays:
+        if d < 0:
+            raise ConfigError(f"--delay-ms: {d:g} is negative")
+    losses = _csv_list(args.loss, "--loss", _finite)
+    for x in losses:
+        if not 0.0 <= x <= 1.0:
+            raise ConfigError(f"--loss: {x:g} is not a probability in [0, 1]")
+    if args.workers is not None and args.workers < 1:
+        raise ConfigError(f"--workers: must be >= 1, got {args.workers}")
+    base = BilateralScenario()
+    if args.scenario is not None:
+        data = load_toml(args.scenario)
+        try:
+            base = merge(base, data)
+        except ConfigError as e:
+            raise ConfigError(f"{args.scenario}: {e}") from None
+    if args.overrides:
+        base = apply_overrides(base, args.overrides)
+    if args.duration_s is not None:
+        base = apply_overrides(base, [f"duration_s={args.duration_s!r}"])
+    from experiments.framework import _prepare_out_dir
+
+    sweep.check_grid(base, archs, delays, losses)  # a bad grid fails before the run folder is made
+    out = _prepare_out_dir(args.out, "sweep")
+    recs = sweep.run_sweep(base, archs, delays, losses, workers=args.workers, out_dir=out,
+                           progress=not args.no_progress)
+    meta = json.loads((out / "sweep.json").read_text(encoding="utf-8"))
+    n_failed = meta.get("n_failed", 0)
+    print(f"sweep: {len(recs)} runs of {base.duration_s:g} s in {meta['elapsed_s']:.1f} s on "
+          f"{meta['workers']} worker{'s' if meta['workers'] != 1 else ''}"
+          + (f"; {n_failed} run(s) FAILED (see report.md)" if n_failed else ""))
+    print(sweep.summary_table(recs))
+    print(f"run folder: {_display_path(str(out))}")
+    return 0
+
+
+_SWEEP_EPILOG = """\
+Each grid point is the base scenario (the default sweep scenario, then --scenario, then --set, then
+--duration-s) with 'arch' set, 'delay_ms' and 'loss_prob' set on BOTH link directions (to_slave and
+to_master; the delay is one-way, so the round trip is twice it) and its own seed: a hash (blake2b) of
+the base seed and the point (arch, delay, loss), so a point keeps its seed whatever else is in the
+grid and the results do not depend on --workers. A run that raises is recorded (its error, stable =
+false), the sweep goes on.
+
+Writes into DIR: results.json and results.csv (one row per run: arch, delay_ms, loss, duration_s,
+seed, every metric, error, wall_time_s; non-finite values as null / empty), report.md (tables per
+architecture and the stability boundary), one PNG per metric, scenario.toml (the base scenario) and
+sweep.json (grid, workers, timing, commit, versions).
+
+exit status: 0 the sweep ran (whatever the runs gave), 2 usage or configuration error
+
+examples:
+  teleop sweep --out runs/sweep1
+  teleop sweep --arch b --delay-ms 0,20,100 --loss 0 --set duration_s=2 --workers 2
+  teleop sweep --keys"""
+
+
+#: The default grid (as the flags spell it; equal to experiments.sweep's DEFAULT_*, which importing here
+#: would make every 'teleop' command pay for numpy).
+SWEEP_DEFAULTS = {"arch": "a,b,c", "delay_ms": "0,1,5,10,20,50,100,200,500", "loss": "0,0.1,0.3"}
+
+
+def _add_sweep(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "sweep", help="delay x loss x architecture sweep of the lockstep bilateral run",
+        description="Run the lockstep bilateral scenario (operator pushing into a 2 N·m/rad wall, holding, "
+                    "retracting) for every architecture x one-way delay x loss of the grid, in parallel, "
+                    "and write a run folder with the metrics, a report with the stability boundary and "
+                    "plots. Prints a summary table and the run folder.",
+        epilog=_SWEEP_EPILOG, formatter_class=_Formatter)
+    p.add_argument("--arch", metavar="LIST", default=SWEEP_DEFAULTS["arch"],
+                   help="comma-separated architectures (a: force-position, b: force-hybrid reflex, "
+                        f"c: task-based). Default: {SWEEP_DEFAULTS['arch']}")
+    p.add_argument("--delay-ms", metavar="LIST", default=SWEEP_DEFAULTS["delay_ms"],
+                   help="comma-separated one-way delays in ms, applied to each direction. "
+                        f"Default: {SWEEP_DEFAULTS['delay_ms']}")
+    p.add_argument("--loss", metavar="LIST", default=SWEEP_DEFAULTS["loss"],
+                   help="comma-separated Bernoulli loss probabilities (0..1), applied to each direction. "
+                        f"Default: {SWEEP_DEFAULTS['loss']}")
+    p.add_argument("--scenario", metavar="FILE.toml", default=None,
+                   help="TOML file with keys of the base scenario to change (a partial BilateralScenario; "
+                        "the scenario.toml of a sweep folder works too). Default: none")
+    p.add_argument("--set", dest="overrides", metavar="KEY=VALUE", action="append", default=[],
+                   help=_SET_HELP.replace("'teleop scenario keys NAME'", "'teleop sweep --keys'"))
+    p.add_argument("--duration-s", metavar="S", type=float, default=None,
+                   help="simulated time of each run in s (same as --set duration_s=S, applied last). "
+                        "Default: the scenario's (10 s)")
+    p.add_argument("--workers", metavar="N", type=int, default=None,
+                   help="worker processes; 1 runs in this process. Default: the number of CPUs "
+                        f"({_cpus()})")
+    p.add_argument("--out", metavar="DIR", default=None,
+                   help="run folder to write (created if missing; existing files are overwritten). "
+                        "Default: runs/sweep-YYYYmmdd-HHMMSS in the current directory")
+    p.add_argument("--no-progress", action="store_true",
+                   help="no progress bar on stderr (by default: a bar on a terminal, else a line every ~10 %%)")
+    p.add_argument("--keys", action="store_true",
+                   help="print the key reference of the sweep's scenario (BilateralScenario) and exit")
+    p.set_defaults(func=_cmd_sweep)
+
+
+def _cpus() -> int:
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except (AttributeError, OSError):
+        return max(1, os.cpu_count() or 1)
+
+# ----------------------------------------------------------------------------------------------------
 # parser and entry point
 
 #: Functions adding one top-level command each (in --help order).
-COMMANDS: list[Callable[[argparse._SubParsersAction], None]] = [_add_experiment, _add_scenario, _add_demo]
+COMMANDS: list[Callable[[argparse._SubParsersAction], None]] = [_add_experiment, _add_scenario, _add_demo,
+                                                                _add_sweep]
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -1,0 +1,773 @@
+"""The in-process delay sweep: one lockstep bilateral run (:mod:`experiments.lockstep`) per grid point.
+
+Grid: architecture x one-way delay x Bernoulli loss.  Each point is the base scenario with ``arch`` set and,
+on BOTH link directions (``to_slave`` and ``to_master``), ``delay_ms`` (one-way, each direction, so the
+round trip is twice it) and ``loss_prob`` set, and with its own seed (:func:`point_seed`).  Every run is
+scored by :func:`experiments.lockstep.metrics`, whatever keys it returns.
+
+Seeds
+    ``seed = int.from_bytes(blake2b(f"{base_seed}|{arch}|{float(delay_ms)!r}|{float(loss)!r}",
+    digest_size=8)) mod 2**31``: a pure function of the base scenario's ``seed`` and the grid point, so a
+    point keeps its seed when the grid around it changes, the same command gives the same runs on any
+    number of workers, and one point can be re-run alone with ``--set seed=<its seed>`` (the lockstep runner
+    then seeds the two link directions with ``2 seed`` and ``2 seed + 1``).  Distinct points get distinct
+    seeds (checked; a collision in 2**31 is never expected for grids of this size).  With ``loss = 0`` and no
+    jitter the seed has no effect: the link draws no random numbers that change anything.
+
+Execution
+    ``workers > 1`` runs the points in a :class:`concurrent.futures.ProcessPoolExecutor` using the ``fork``
+    start method on Linux when the calling process has a single thread (the workers inherit the imported
+    modules, so no run pays an import), else ``spawn``.  Workers get the base scenario once (initializer)
+    and then only ``(index, arch, delay_ms, loss, seed)`` per run; they send back a small dict of plain
+    Python numbers, never the recorded arrays.  BLAS is pinned to one thread before numpy is imported
+    (``OPENBLAS_NUM_THREADS=1`` etc., unless the caller set them): 10x10 matrix exponentials are far slower
+    with a thread pool fighting the other workers for the cores.  ``workers == 1`` runs in this process.
+    A run that raises is recorded with its ``error`` message and ``stable: false``.  A worker process that
+    dies (a crash below Python) breaks the pool: the runs not finished by then are recorded the same way,
+    with a ``BrokenProcessPool`` error, and the sweep still writes its folder.  The pool then draws the plots.
+    Per run the machinery costs a few milliseconds (building and validating the point's scenario, the
+    round trip of two small tuples/dicts) against about 2.5 s of lockstep simulation for a 10 s run.
+
+Outputs in the run folder (:func:`write_outputs`): ``results.json`` and ``results.csv`` (one row per run:
+``arch, delay_ms, loss, duration_s, seed``, every metric, ``error``, ``wall_time_s``; non-finite values as
+JSON ``null`` / an empty CSV cell), ``report.md``, one ``<metric>.png`` per metric, ``scenario.toml`` (the base
+scenario) and ``sweep.json`` (grid, workers, timing, commit, versions, units).
+"""
+
+from __future__ import annotations
+
+import os
+
+for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):  # before numpy is imported
+    os.environ.setdefault(_var, "1")
+
+import concurrent.futures as _cf
+import csv
+import dataclasses
+import datetime as _dt
+import hashlib
+import io
+import json
+import math
+import multiprocessing
+import signal
+import sys
+import threading
+import time
+from pathlib import Path
+from typing import Any, Iterable, Sequence, TextIO
+
+from common.config import dump_toml, to_dict
+from common.params import ConfigError
+from experiments.framework import git_commit, to_jsonable, versions
+from experiments.lockstep import ARCHS, BilateralScenario
+
+__all__ = [
+    "ARCH_NAMES",
+    "DEFAULT_ARCHS",
+    "DEFAULT_DELAYS_MS",
+    "DEFAULT_LOSSES",
+    "KEY_METRICS",
+    "Progress",
+    "check_grid",
+    "grid_points",
+    "point_scenario",
+    "point_seed",
+    "run_sweep",
+    "start_method",
+    "summary_table",
+    "write_outputs",
+]
+
+DEFAULT_ARCHS: tuple[str, ...] = ARCHS
+DEFAULT_DELAYS_MS: tuple[float, ...] = (0.0, 1.0, 5.0, 10.0, 20.0, 50.0, 100.0, 200.0, 500.0)
+DEFAULT_LOSSES: tuple[float, ...] = (0.0, 0.1, 0.3)
+
+ARCH_NAMES = {"a": "force-position", "b": "force-hybrid reflex", "c": "task-based"}
+
+#: Metrics shown in report.md's tables (those that metrics() returns, in this order); all of them go to
+#: results.json/csv and get a plot.
+KEY_METRICS: tuple[str, ...] = ("rms_position_error", "max_position_error", "rms_force_error", "peak_slave_force",
+                                "steady_contact_force", "first_contact_overshoot", "free_motion_drag", "stable")
+
+#: Columns every record has before the metrics, and after them.
+POINT_COLUMNS = ("arch", "delay_ms", "loss", "duration_s", "seed")
+TAIL_COLUMNS = ("error", "wall_time_s")
+
+_SEED_MOD = 2 ** 31
+
+
+# ----------------------------------------------------------------------------------------------------
+# grid
+
+
+def point_seed(base_seed: int, arch: str, delay_ms: float, loss: float) -> int:
+    """The seed of one grid point (see the module docstring): blake2b of the base seed and the point."""
+    text = f"{int(base_seed)}|{arch}|{float(delay_ms)!r}|{float(loss)!r}"
+    digest = hashlib.blake2b(text.encode(), digest_size=8).digest()
+    return int.from_bytes(digest, "big") % _SEED_MOD
+
+
+def _distinct(values: Iterable[Any]) -> list[Any]:
+    out: list[Any] = []
+    for v in values:
+        if v not in out:
+            out.append(v)
+    return out
+
+
+def grid_points(base: BilateralScenario, archs: Sequence[str], delays_ms: Sequence[float],
+                losses: Sequence[float]) -> list[tuple[str, float, float, int]]:
+    """The distinct grid points ``(arch, delay_ms, loss, seed)``: archs in the given order, delays and losses
+    ascending.  Raises :class:`ConfigError` for an unknown architecture or an empty axis."""
+    archs = _distinct(str(a) for a in archs)
+    bad = [a for a in archs if a not in ARCHS]
+    if bad:
+        raise ConfigError(f"arch {bad[0]!r} is not one of {', '.join(ARCHS)}")
+    delays = sorted(_distinct(float(d) for d in delays_ms))
+    loss_v = sorted(_distinct(float(x) for x in losses))
+    for name, axis in (("arch", archs), ("delay_ms", delays), ("loss", loss_v)):
+        if not axis:
+            raise ConfigError(f"{name}: the sweep needs at least one value")
+    pts = [(a, d, x, point_seed(base.seed, a, d, x)) for a in archs for d in delays for x in loss_v]
+    seeds = [p[3] for p in pts]
+    if len(set(seeds)) != len(seeds):  # ~1e-6 for 81 points; never silently reuse a seed
+        raise ConfigError(f"seed: the derived seeds of two grid points collide for base seed {base.seed}; "
+                          f"choose another seed")
+    return pts
+
+
+def check_grid(base: BilateralScenario, archs: Sequence[str], delays_ms: Sequence[float],
+               losses: Sequence[float]) -> list[tuple[str, float, float, int]]:
+    """:func:`grid_points`, after checking that every point is a valid scenario (:class:`ConfigError`
+    naming the point and the key otherwise), so that a bad grid fails before anything runs.
+
+    The axes are independent fields, so each value is checked once (not every combination)."""
+    pts = grid_points(base, archs, delays_ms, losses)
+    checks = [(f"arch={a}", {"arch": a}, {}) for a in _distinct(p[0] for p in pts)]
+    checks += [(f"delay_ms={d:g}", {}, {"delay_ms": d}) for d in _distinct(p[1] for p in pts)]
+    checks += [(f"loss={x:g}", {}, {"loss_prob": x}) for x in _distinct(p[2] for p in pts)]
+    for what, top, link in checks:
+        try:
+            _replace(base, top, link)
+        except ConfigError as e:
+            raise ConfigError(f"grid value {what}: {e}") from None
+    return pts
+
+
+def _replace(base: BilateralScenario, top: dict, link: dict) -> BilateralScenario:
+    """``base`` with top-level ``top`` and, on both link directions, ``link`` changed (validated; a
+    :class:`ConfigError` names the dotted key, e.g. ``to_slave.delay_ms``)."""
+    new = dict(top)
+    for name in ("to_slave", "to_master") if link else ():
+        try:
+            new[name] = dataclasses.replace(getattr(base, name), **link)
+        except ConfigError as e:
+            msg = str(e)
+            head = type(getattr(base, name)).__name__ + "."
+            raise ConfigError(name + "." + msg[len(head):] if msg.startswith(head) else f"{name}: {msg}") from None
+    try:
+        return dataclasses.replace(base, **new)
+    except ConfigError as e:
+        msg = str(e)
+        head = type(base).__name__ + "."
+        raise ConfigError(msg[len(head):] if msg.startswith(head) else msg) from None
+
+
+def point_scenario(base: BilateralScenario, arch: str, delay_ms: float, loss: float,
+                   seed: int | None = None) -> BilateralScenario:
+    """``base`` with ``arch``, both directions' ``delay_ms`` and ``loss_prob``, and the point's seed."""
+    if seed is None:
+        seed = point_seed(base.seed, arch, delay_ms, loss)
+    return _replace(base, {"arch": arch, "seed": int(seed)},
+                    {"delay_ms": float(delay_ms), "loss_prob": float(loss)})
+
+
+# ----------------------------------------------------------------------------------------------------
+# one run (in a worker or in-process)
+
+
+def _simulate(sc: BilateralScenario) -> tuple[dict, dict]:
+    """Run one scenario and score it: ``(metrics, units)``.  Tests replace it to inject failures."""
+    from experiments import lockstep
+
+    return lockstep.metrics(sc, lockstep.run(sc))
+
+
+def _plain(v: Any) -> Any:
+    """A metric value as a plain Python bool/int/float/str (non-finite floats kept as float)."""
+    if v is None or isinstance(v, (bool, str)):
+        return v
+    if isinstance(v, int):
+        return int(v)
+    if isinstance(v, float):
+        return float(v)
+    item = getattr(v, "item", None)  # numpy scalar
+    if callable(item):
+        return _plain(item())
+    return str(v)
+
+
+_base: BilateralScenario | None = None
+
+
+def _init_worker(base: BilateralScenario) -> None:
+    global _base
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the parent's business: it stops the pool
+    _base = base
+
+
+def _run_point(task: tuple[int, str, float, float, int]) -> tuple[int, dict, dict]:
+    """One grid point -> ``(index, record, units)``; never raises for a failing run."""
+    i, arch, delay, loss, seed = task
+    base = _base
+    t0 = time.perf_counter()
+    units: dict = {}
+    rec: dict[str, Any] = {}
+    try:
+        sc = point_scenario(base, arch, delay, loss, seed)
+        m, units = _simulate(sc)
+        rec.update({str(k): _plain(v) for k, v in m.items()})
+        rec["error"] = None
+    except Exception as e:  # noqa: BLE001 -- a failing run is a result, not the end of the sweep
+        rec = {"stable": False, "error": f"{type(e).__name__}: {e}".strip()}
+    rec["wall_time_s"] = round(time.perf_counter() - t0, 4)
+    return i, rec, {str(k): str(v) for k, v in dict(units or {}).items()}
+
+
+# ----------------------------------------------------------------------------------------------------
+# progress
+
+
+def _hms(s: float) -> str:
+    s = max(0, int(round(s)))
+    return f"{s // 3600}:{s // 60 % 60:02d}:{s % 60:02d}" if s >= 3600 else f"{s // 60}:{s % 60:02d}"
+
+
+class Progress:
+    """A text progress bar ``[#####.....] done/total pct elapsed ETA`` on ``stream`` (stderr).
+
+    On a TTY it is redrawn in place at every update; otherwise one line is printed each time another ~10 %
+    of the runs has finished (and at the end).
+    """
+
+    WIDTH = 30
+
+    def __init__(self, total: int, stream: TextIO | None = None, label: str = "sweep",
+                 enabled: bool = True) -> None:
+        self.total, self.done, self.label, self.enabled = total, 0, label, enabled
+        self.stream = sys.stderr if stream is None else stream
+        isatty = getattr(self.stream, "isatty", None)
+        self.tty = bool(isatty()) if callable(isatty) else False
+        self.t0 = time.perf_counter()
+        self._next_decile = 1
+        self._last = 0
+        if self.enabled and self.tty:
+            self._draw()
+
+    def _line(self) -> str:
+        el = time.perf_counter() - self.t0
+        frac = self.done / self.total if self.total else 1.0
+        eta = el / self.done * (self.total - self.done) if self.done else float("nan")
+        eta_s = _hms(eta) if math.isfinite(eta) else "?"
+        n = int(round(self.WIDTH * frac))
+        return (f"{self.label} [{'#' * n}{'.' * (self.WIDTH - n)}] {self.done}/{self.total} {frac:4.0%} "
+                f"elapsed {_hms(el)} ETA {eta_s}")
+
+    def _draw(self) -> None:
+        line = self._line()
+        self.stream.write("\r" + line.ljust(self._last))  # blank out a longer previous line
+        self._last = len(line)
+        self.stream.flush()
+
+    def close(self) -> None:
+        """End an unfinished bar's line (a run interrupted midway), so the next message starts afresh."""
+        if self.enabled and self.tty and self.done < self.total:
+            self.stream.write("\n")
+            self.stream.flush()
+
+    def update(self, n: int = 1) -> None:
+        self.done += n
+        if not self.enabled:
+            return
+        if self.tty:
+            self._draw()
+            if self.done >= self.total:
+                self.stream.write("\n")
+                self.stream.flush()
+            return
+        if self.total and (self.done * 10 >= self._next_decile * self.total or self.done >= self.total):
+            while self.done * 10 >= self._next_decile * self.total:
+                self._next_decile += 1
+            self.stream.write(self._line() + "\n")
+            self.stream.flush()
+
+
+# ----------------------------------------------------------------------------------------------------
+# the sweep
+
+
+def start_method() -> str:
+    """``"fork"`` on Linux when this process runs a single thread (forking a threaded process can deadlock
+    the child on a lock some other thread held), else ``"spawn"``."""
+    if sys.platform.startswith("linux") and threading.active_count() == 1 \
+            and "fork" in multiprocessing.get_all_start_methods():
+        return "fork"
+    return "spawn"
+
+
+def default_workers() -> int:
+    """The number of CPUs this process may run on."""
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except (AttributeError, OSError):
+        return max(1, os.cpu_count() or 1)
+
+
+def _failed(msg: str) -> dict:
+    return {"stable": False, "error": msg, "wall_time_s": None}
+
+
+def _pool(base: BilateralScenario, workers: int, n_tasks: int, info: dict) -> _cf.ProcessPoolExecutor | None:
+    """The worker processes (None: run in this process)."""
+    if workers <= 1 or n_tasks <= 1:
+        info["start_method"] = "in-process"
+        return None
+    method = start_method()
+    info["start_method"] = method
+    import experiments.lockstep  # noqa: F401 -- imported once here, inherited by forked workers
+
+    return _cf.ProcessPoolExecutor(max_workers=min(workers, n_tasks),
+                                   mp_context=multiprocessing.get_context(method),
+                                   initializer=_init_worker, initargs=(base,))
+
+
+def _kill(ex: _cf.ProcessPoolExecutor | None) -> None:
+    """Stop our own worker processes now (Ctrl-C or an error in the parent)."""
+    if ex is None:
+        return
+    for p in list((getattr(ex, "_processes", None) or {}).values()):
+        p.terminate()
+    ex.shutdown(wait=False, cancel_futures=True)
+
+
+def _execute(base: BilateralScenario, tasks: list[tuple], ex: _cf.ProcessPoolExecutor | None,
+             progress: Progress) -> dict[int, tuple[dict, dict]]:
+    """Run the tasks; ``index -> (record, units)``."""
+    out: dict[int, tuple[dict, dict]] = {}
+    if ex is None:
+        global _base
+        saved, _base = _base, base
+        try:
+            for task in tasks:
+                i, rec, units = _run_point(task)
+                out[i] = (rec, units)
+                progress.update()
+        finally:
+            _base = saved
+        return out
+    futs = {ex.submit(_run_point, t): t[0] for t in tasks}
+    for fut in _cf.as_completed(futs):
+        i = futs[fut]
+        try:
+            _, rec, units = fut.result()
+        except Exception as e:  # noqa: BLE001 -- a dead worker (BrokenProcessPool) or a pickling error
+            rec, units = _failed(f"{type(e).__name__}: {e}".strip()), {}
+        out[i] = (rec, units)
+        progress.update()
+    return out
+
+
+def _records(base: BilateralScenario, pts: list[tuple], results: dict[int, tuple[dict, dict]]
+             ) -> tuple[list[dict], dict[str, str], list[str]]:
+    """Records in grid order with the same columns each (null where a run has no value)."""
+    metric_keys: list[str] = []
+    units: dict[str, str] = {}
+    for i in range(len(pts)):
+        rec, u = results[i]
+        for k in rec:
+            if k not in TAIL_COLUMNS and k not in metric_keys:
+                metric_keys.append(k)
+        for k, v in u.items():
+            units.setdefault(k, v)
+    # keys of successful runs first (metrics()'s own order), those only failures have (stable) after
+    ok_first = [k for i in range(len(pts)) if results[i][0].get("error") is None for k in results[i][0]]
+    ordered = _distinct([k for k in ok_first if k not in TAIL_COLUMNS] + metric_keys)
+    recs = []
+    for i, (arch, delay, loss, seed) in enumerate(pts):
+        rec, _ = results[i]
+        row: dict[str, Any] = {"arch": arch, "delay_ms": delay, "loss": loss,
+                               "duration_s": base.duration_s, "seed": seed}
+        for k in ordered:
+            if k in POINT_COLUMNS:
+                continue
+            row[k] = rec.get(k)
+        for k in TAIL_COLUMNS:
+            row[k] = rec.get(k)
+        recs.append(to_jsonable(row))
+    return recs, units, [k for k in ordered if k not in POINT_COLUMNS]
+
+
+def run_sweep(base: BilateralScenario, archs: Sequence[str] = DEFAULT_ARCHS,
+              delays_ms: Sequence[float] = DEFAULT_DELAYS_MS, losses: Sequence[float] = DEFAULT_LOSSES,
+              workers: int | None = None, out_dir: str | os.PathLike | None = None,
+              progress: bool = True, *, plots: bool = True) -> list[dict]:
+    """Run the grid and return one JSON-ready record per distinct point, in grid order (arch, then delay,
+    then loss).  With ``out_dir`` the run folder is written too (see :func:`write_outputs`; ``plots=False``
+    leaves out the PNGs, which take about as long as a few short runs).
+
+    ``workers`` defaults to the number of CPUs; 1 runs in this process.  Raises :class:`ConfigError` if a
+    grid point is not a valid scenario (checked for all points before anything runs); a run that fails
+    while running is recorded, never raised.
+    """
+    if workers is None:
+        workers = default_workers()
+    if int(workers) != workers or workers < 1:
+        raise ConfigError(f"workers: must be an integer >= 1, got {workers!r}")
+    workers = int(workers)
+    pts = check_grid(base, archs, delays_ms, losses)
+    out = None
+    if out_dir is not None:
+        from experiments.framework import _prepare_out_dir
+
+        out = _prepare_out_dir(out_dir, "sweep")
+    tasks = [(i, a, d, x, s) for i, (a, d, x, s) in enumerate(pts)]
+    info: dict[str, Any] = {}
+    started = _dt.datetime.now().astimezone()
+    bar = Progress(len(tasks), enabled=progress)
+    t0 = time.perf_counter()
+    ex = _pool(base, workers, len(tasks), info)
+    try:
+        results = _execute(base, tasks, ex, bar)
+        elapsed = time.perf_counter() - t0
+        recs, units, metric_keys = _records(base, pts, results)
+        if out is not None:
+            meta = {
+                "grid": {"archs": _distinct(p[0] for p in pts), "delays_ms": _distinct(p[1] for p in pts),
+                         "losses": _distinct(p[2] for p in pts)},
+                "n_runs": len(recs),
+                "n_failed": sum(1 for r in recs if r.get("error")),
+                "workers": min(workers, len(tasks)),
+                "start_method": info.get("start_method"),
+                "base_seed": base.seed,
+                "seed_rule": "seed = int.from_bytes(blake2b(f'{base_seed}|{arch}|{float(delay_ms)!r}|"
+                             "{float(loss)!r}', digest_size=8), 'big') % 2**31",
+                "per_point_keys": ["arch", "seed", "to_slave.delay_ms", "to_slave.loss_prob",
+                                   "to_master.delay_ms", "to_master.loss_prob"],
+                "metrics": metric_keys,
+                "units": units,
+                "started_at": started.isoformat(timespec="milliseconds"),
+                "elapsed_s": round(elapsed, 3),
+                "commit": git_commit(),
+                "versions": versions(),
+            }
+            write_outputs(out, base, recs, meta, plots=plots, executor=ex)
+    except BaseException:
+        _kill(ex)
+        bar.close()
+        raise
+    if ex is not None:
+        ex.shutdown(wait=True)
+    return recs
+
+
+# ----------------------------------------------------------------------------------------------------
+# outputs
+
+
+def _write_text(path: Path, text: str) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(text, encoding="utf-8")
+    os.replace(tmp, path)
+
+
+def _csv_cell(v: Any) -> str:
+    if v is None:
+        return ""
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, float):
+        return repr(v)
+    return str(v)
+
+
+def results_csv(recs: list[dict]) -> str:
+    """The records as CSV: a header of the columns; ``true``/``false``; ``repr`` floats; null as empty."""
+    cols = list(recs[0]) if recs else list(POINT_COLUMNS)
+    buf = io.StringIO()
+    w = csv.writer(buf, lineterminator="\n")
+    w.writerow(cols)
+    for r in recs:
+        w.writerow([_csv_cell(r.get(c)) for c in cols])
+    return buf.getvalue()
+
+
+def write_outputs(out: Path, base: BilateralScenario, recs: list[dict], meta: dict, plots: bool = True,
+                  executor: _cf.Executor | None = None) -> None:
+    """Write results.json/csv, scenario.toml, sweep.json, report.md and the plots into ``out`` (the plots
+    drawn by ``executor``'s workers when given: the sweep's pool, idle by then)."""
+    out = Path(out)
+    _write_text(out / "results.json", json.dumps(recs, indent=1, allow_nan=False, ensure_ascii=False) + "\n")
+    _write_text(out / "results.csv", results_csv(recs))
+    _write_text(out / "scenario.toml", dump_toml(
+        to_dict(base),
+        header="base scenario of a delay sweep (teleop sweep); per grid point the sweep sets arch, seed\n"
+               "and, on both to_slave and to_master, delay_ms and loss_prob (see sweep.json)\n"
+               "re-run with: teleop sweep --scenario scenario.toml"))
+    meta = dict(meta)
+    meta["plots"] = _plots(out, recs, meta, executor) if plots else []
+    _write_text(out / "sweep.json", json.dumps(to_jsonable(meta), indent=2, allow_nan=False,
+                                               ensure_ascii=False) + "\n")
+    _write_text(out / "report.md", report_md(base, recs, meta))
+
+
+# ---- report
+
+
+_DISPLAY_UNITS = {"rad": ("mrad", 1e3), "N·m": ("mN·m", 1e3), "m": ("mm", 1e3), "N": ("mN", 1e3)}
+
+
+def _shown_unit(unit: str | None) -> tuple[str, float]:
+    if unit in _DISPLAY_UNITS:
+        return _DISPLAY_UNITS[unit]
+    return (unit or "", 1.0)
+
+
+def _cell(v: Any, scale: float = 1.0) -> str:
+    if v is None:
+        return "–"
+    if isinstance(v, bool):
+        return "yes" if v else "**no**"
+    if isinstance(v, (int, float)):
+        x = v * scale
+        if isinstance(v, int) and scale == 1.0:
+            return str(v)
+        return f"{x:.4g}"
+    return str(v)
+
+
+def _num(v: float) -> str:
+    return f"{v:g}"
+
+
+def boundaries(recs: list[dict]) -> dict[tuple[str, float], dict]:
+    """Per (arch, loss): ``first`` = the smallest delay whose run is not stable (None: stable throughout),
+    ``unstable`` = every delay that is not stable, ``recovered`` = larger delays that are stable again,
+    ``failed`` = delays whose run raised."""
+    out: dict[tuple[str, float], dict] = {}
+    for r in recs:
+        key = (r["arch"], r["loss"])
+        b = out.setdefault(key, {"first": None, "unstable": [], "recovered": [], "failed": [], "n": 0,
+                                 "n_stable": 0})
+        b["n"] += 1
+        stable = r.get("stable") is True
+        b["n_stable"] += stable
+        if r.get("error"):
+            b["failed"].append(r["delay_ms"])
+        if not stable:
+            b["unstable"].append(r["delay_ms"])
+            if b["first"] is None or r["delay_ms"] < b["first"]:
+                b["first"] = r["delay_ms"]
+    for r in recs:
+        b = out[(r["arch"], r["loss"])]
+        if b["first"] is not None and r["delay_ms"] > b["first"] and r.get("stable") is True:
+            b["recovered"].append(r["delay_ms"])
+    return out
+
+
+def _boundary_text(b: dict) -> str:
+    if b["first"] is None:
+        return "stable throughout"
+    s = f"{_num(b['first'])} ms"
+    if b["first"] in b["failed"]:
+        s += " (run failed)"
+    if b["recovered"]:  # not monotonic in the delay: say which delays are not stable
+        s += f" (not monotonic: not stable at {', '.join(_num(d) for d in sorted(b['unstable']))} ms)"
+    return s
+
+
+def _scenario_lines(base: BilateralScenario) -> list[str]:
+    """Keys of ``base`` that differ from ``BilateralScenario()`` (except the per-point ones)."""
+    def flat(d: dict, prefix: str = "") -> dict:
+        o = {}
+        for k, v in d.items():
+            key = f"{prefix}{k}"
+            if isinstance(v, dict):
+                o.update(flat(v, key + "."))
+            else:
+                o[key] = v
+        return o
+
+    per_point = {"arch", "seed", "to_slave.delay_ms", "to_slave.loss_prob", "to_master.delay_ms",
+                 "to_master.loss_prob"}
+    try:
+        ref = flat(to_dict(BilateralScenario()))
+    except ConfigError:
+        ref = {}
+    cur = flat(to_dict(base))
+    return [f"`{k} = {v!r}`" for k, v in cur.items() if k not in per_point and ref.get(k, object()) != v]
+
+
+def report_md(base: BilateralScenario, recs: list[dict], meta: dict) -> str:
+    units = meta.get("units", {})
+    metric_keys = [k for k in meta.get("metrics", []) if k != "error"]
+    key = [k for k in KEY_METRICS if k in metric_keys] or [
+        k for k in metric_keys if any(isinstance(r.get(k), (int, float)) for r in recs)]
+    grid = meta["grid"]
+    L: list[str] = []
+    L.append("# Delay sweep")
+    L.append("")
+    changed = _scenario_lines(base)
+    L.append(f"Scenario: the default sweep scenario (`BilateralScenario`: unscaled RE-40 pair, 2 N·m/rad wall at "
+             f"1 rad, push-hold-retract) with "
+             + (", ".join(changed) if changed else "no changes")
+             + f"; duration {base.duration_s:g} s, dt {base.dt_s:g} s, slave force limit "
+               f"{base.slave.force_limit * 1e3:g} mN·m, base seed {base.seed} (full base scenario: "
+               f"`scenario.toml`).")
+    L.append("")
+    delays = ", ".join(_num(d) for d in grid["delays_ms"])
+    L.append(f"Grid: arch {', '.join(grid['archs'])} x one-way delay {delays} ms "
+             f"(each direction) x loss {', '.join(_num(x) for x in grid['losses'])} (each direction) = "
+             f"{meta['n_runs']} runs, each with its own seed (see `sweep.json`: seed_rule).")
+    L.append("")
+    L.append(f"Took {meta['elapsed_s']:.1f} s on {meta['workers']} worker{'s' if meta['workers'] != 1 else ''} "
+             f"({meta.get('start_method')}); {meta.get('n_failed', 0)} run(s) failed.")
+    L.append("")
+    bd = boundaries(recs)
+    L.append("## Stability boundary")
+    L.append("")
+    L.append("Smallest one-way delay at which the run is not stable (`stable` false or the run failed), per loss.")
+    L.append("")
+    L.append("| arch | " + " | ".join(f"loss {_num(x)}" for x in grid["losses"]) + " |")
+    L.append("|---|" + "---|" * len(grid["losses"]))
+    for a in grid["archs"]:
+        L.append(f"| {a} ({ARCH_NAMES.get(a, a)}) | "
+                 + " | ".join(_boundary_text(bd[(a, x)]) for x in grid["losses"]) + " |")
+    L.append("")
+    by_point = {(r["arch"], r["delay_ms"], r["loss"]): r for r in recs}
+    heads = []
+    for k in key:
+        u, _ = _shown_unit(units.get(k))
+        heads.append(f"{k} [{u}]" if u and k != "stable" else k)
+    for a in grid["archs"]:
+        L.append(f"## Architecture {a}: {ARCH_NAMES.get(a, a)}")
+        L.append("")
+        for x in grid["losses"]:
+            L.append(f"### {a}, loss {_num(x)}: stability boundary {_boundary_text(bd[(a, x)])}")
+            L.append("")
+            L.append("| delay [ms] | " + " | ".join(heads) + " |")
+            L.append("|---:|" + "---:|" * len(heads))
+            for d in grid["delays_ms"]:
+                r = by_point[(a, d, x)]
+                cells = [_cell(r.get(k), _shown_unit(units.get(k))[1]) for k in key]
+                L.append(f"| {_num(d)} | " + " | ".join(cells) + " |")
+            L.append("")
+    failed = [r for r in recs if r.get("error")]
+    if failed:
+        L.append("## Failed runs")
+        L.append("")
+        for r in failed:
+            L.append(f"- arch {r['arch']}, delay {_num(r['delay_ms'])} ms, loss {_num(r['loss'])}, "
+                     f"seed {r['seed']}: {r['error']}")
+        L.append("")
+    if meta.get("plots"):
+        L.append("## Plots")
+        L.append("")
+        L.append(" ".join(f"[{p}]({p})" for p in meta["plots"]))
+        L.append("")
+    return "\n".join(L)
+
+
+def summary_table(recs: list[dict]) -> str:
+    """A compact text table: per architecture and loss the stability boundary, and the stable-run count."""
+    bd = boundaries(recs)
+    archs = _distinct(r["arch"] for r in recs)
+    losses = _distinct(r["loss"] for r in recs)
+    rows = [["arch"] + [f"loss={_num(x)}" for x in losses] + ["stable runs", "failed"]]
+    for a in archs:
+        cells = []
+        for x in losses:
+            b = bd[(a, x)]
+            cells.append("-" if b["first"] is None else f"{_num(b['first'])} ms" + ("*" if b["recovered"] else ""))
+        n = sum(bd[(a, x)]["n"] for x in losses)
+        ns = sum(bd[(a, x)]["n_stable"] for x in losses)
+        nf = sum(len(bd[(a, x)]["failed"]) for x in losses)
+        rows.append([a] + cells + [f"{ns}/{n}", str(nf)])
+    w = [max(len(r[i]) for r in rows) for i in range(len(rows[0]))]
+    lines = ["stability boundary = smallest one-way delay that is not stable (- stable throughout, "
+             "* stable again above it):"]
+    lines += ["  " + "  ".join(c.ljust(w[i]) for i, c in enumerate(r)).rstrip() for r in rows]
+    return "\n".join(lines)
+
+
+# ---- plots
+
+
+def _plots(out: Path, recs: list[dict], meta: dict, executor: _cf.Executor | None = None) -> list[str]:
+    """One PNG per metric against delay (symlog x), one line per architecture and loss; returns the names."""
+    jobs = [(str(out), k, recs, meta) for k in meta.get("metrics", [])]
+    if executor is not None:
+        try:
+            return [name for name in executor.map(_plot_metric, jobs) if name]
+        except _cf.process.BrokenProcessPool:  # a worker died during the runs: draw here instead
+            pass
+    return [name for name in map(_plot_metric, jobs) if name]
+
+
+def _plot_metric(job: tuple[str, str, list[dict], dict]) -> str | None:
+    """Draw ``<metric>.png``; None for a metric without numbers."""
+    out_s, k, recs, meta = job
+    out = Path(out_s)
+    from experiments import figures  # selects the Agg backend before any pyplot import
+    from matplotlib.figure import Figure
+    from matplotlib.ticker import NullLocator
+
+    units = meta.get("units", {})
+    grid = meta["grid"]
+    colors = {"a": "tab:blue", "b": "tab:red", "c": "tab:green"}
+    styles = ["-", "--", ":", "-."]
+    markers = ["o", "s", "^", "D"]
+    by_point = {(r["arch"], r["delay_ms"], r["loss"]): r for r in recs}
+    delays = grid["delays_ms"]
+    vals = [r.get(k) for r in recs]
+    if not any(isinstance(v, (int, float)) for v in vals):
+        return None  # a text-only column
+    is_bool = all(v is None or isinstance(v, bool) for v in vals)
+    u, scale = _shown_unit(units.get(k)) if not is_bool else ("", 1.0)
+    fig = Figure(figsize=(7.0, 4.2), dpi=figures.DPI)
+    ax = fig.add_subplot(1, 1, 1)
+    ys_all = []
+    for a in grid["archs"]:
+        for j, x in enumerate(grid["losses"]):
+            ys, unstable = [], []
+            for d in delays:
+                v = by_point[(a, d, x)].get(k)
+                y = float(v) * scale if isinstance(v, (int, float)) else math.nan
+                ys.append(y)
+                unstable.append(by_point[(a, d, x)].get("stable") is not True)
+            ys_all += [y for y in ys if math.isfinite(y)]
+            ax.plot(delays, ys, linestyle=styles[j % len(styles)], marker=markers[j % len(markers)],
+                    markersize=4, color=colors.get(a), label=f"{a}, loss {_num(x)}")
+            xu = [d for d, y, us in zip(delays, ys, unstable) if us and math.isfinite(y)]
+            yu = [y for y, us in zip(ys, unstable) if us and math.isfinite(y)]
+            if xu:
+                ax.plot(xu, yu, linestyle="none", marker="x", markersize=9, color="k")
+    ax.set_xscale("symlog", linthresh=1.0)
+    ax.set_xlim(left=0.0)
+    ax.set_xticks(delays, [_num(d) for d in delays])  # the grid's delays, written as numbers
+    ax.xaxis.set_minor_locator(NullLocator())
+    pos = [y for y in ys_all if y > 0]
+    if not is_bool and pos and len(pos) == len(ys_all) and max(pos) / min(pos) > 100:
+        ax.set_yscale("log")
+    if is_bool:
+        ax.set_yticks([0, 1], ["no", "yes"])
+        ax.set_ylim(-0.1, 1.1)
+    ax.set_xlabel("one-way delay, each direction [ms]")
+    ax.set_ylabel(f"{k} [{u}]" if u else k)
+    ax.set_title(f"{k} against delay (x: not stable)", fontsize=10)
+    ax.grid(True, which="both", alpha=0.3)
+    ax.legend(fontsize=7, ncol=len(grid["archs"]), loc="best")
+    fig.subplots_adjust(left=0.12, right=0.98, bottom=0.12, top=0.92)  # tight_layout would double the cost
+    name = f"{k}.png"
+    fig.savefig(out / name)
+    return name

@@ -1,0 +1,277 @@
+"""The delay sweep (experiments/sweep.py) and ``teleop sweep``: grid, seeds, files, determinism, failures.
+
+Runs are short (0.5 s) with the operator's push-hold-retract compressed into them, so that the slave reaches
+the wall and the lossy runs' random numbers matter; the hold window is moved into the run accordingly.
+"""
+
+import contextlib
+import csv
+import dataclasses
+import io
+import json
+import math
+import os
+import tomllib
+
+import pytest
+
+from common.config import apply_overrides, merge
+from experiments import lockstep, sweep
+from experiments.lockstep import BilateralScenario
+from link.model import LinkParams
+from teleop import cli
+
+SHORT = ["duration_s=0.5", "hold_window_s=[0.3, 0.4]",
+         "master.hand.intent.times_s=[0.0, 0.02, 0.25, 0.35, 0.45, 0.5]",
+         "master.hand.intent.values=[0.0, 0.0, 1.25, 1.25, 0.0, 0.0]"]
+ARCHS, DELAYS, LOSSES = ["a", "c"], [0.0, 5.0], [0.0, 0.2]
+GRID = {(a, d, x) for a in ARCHS for d in DELAYS for x in LOSSES}
+VOLATILE = {"wall_time_s"}
+
+
+def short_base() -> BilateralScenario:
+    return apply_overrides(BilateralScenario(), SHORT)
+
+
+def strip(recs):
+    return [{k: v for k, v in r.items() if k not in VOLATILE} for r in recs]
+
+
+@pytest.fixture(scope="module")
+def cli_run(tmp_path_factory):
+    """One in-process CLI sweep (grid with a duplicate and unsorted values) and its printed output."""
+    out = tmp_path_factory.mktemp("sweep") / "run"
+    argv = ["sweep", "--arch", "a,c,a", "--delay-ms", "5,0", "--loss", "0,0.2,0.0", "--workers", "1",
+            "--out", str(out), "--no-progress"]
+    for s in SHORT:
+        argv += ["--set", s]
+    buf = io.StringIO()
+    with contextlib.redirect_stdout(buf):
+        code = cli.main(argv)
+    return code, buf.getvalue(), out
+
+
+def _strict_json(path):
+    def bad(c):
+        raise AssertionError(f"{path.name}: non-JSON constant {c}")
+    return json.loads(path.read_text(encoding="utf-8"), parse_constant=bad)
+
+
+def test_cli_writes_every_file(cli_run):
+    code, text, out = cli_run
+    assert code == 0
+    assert text.splitlines()[-1] == f"run folder: {cli._display_path(str(out))}"
+    assert "stability boundary" in text
+    recs = _strict_json(out / "results.json")
+    meta = _strict_json(out / "sweep.json")
+    for k in ("grid", "workers", "elapsed_s", "commit", "versions", "units", "seed_rule"):
+        assert k in meta
+    assert meta["workers"] == 1 and meta["n_runs"] == len(GRID)
+    assert meta["grid"] == {"archs": ARCHS, "delays_ms": DELAYS, "losses": LOSSES}
+    # scenario.toml is the base scenario as run: it loads back into the same scenario
+    data = tomllib.loads((out / "scenario.toml").read_text(encoding="utf-8"))
+    assert merge(BilateralScenario(), data) == short_base()
+    # one PNG per metric, real PNG files
+    metric_keys = [k for k in recs[0] if k not in sweep.POINT_COLUMNS + sweep.TAIL_COLUMNS]
+    assert metric_keys and "stable" in metric_keys
+    for k in metric_keys:
+        assert (out / f"{k}.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    report = (out / "report.md").read_text(encoding="utf-8")
+    assert "Stability boundary" in report and "[mrad]" in report and "on 1 worker" in report
+    for a in ARCHS:
+        assert f"## Architecture {a}" in report
+
+
+def test_results_cover_the_grid_with_finite_metrics(cli_run):
+    _, _, out = cli_run
+    recs = _strict_json(out / "results.json")
+    keys = [(r["arch"], r["delay_ms"], r["loss"]) for r in recs]
+    assert len(keys) == len(set(keys)) and set(keys) == GRID
+    m, _ = lockstep.metrics(short_base(), lockstep.run(dataclasses.replace(short_base(), duration_s=0.01)))
+    for r in recs:
+        assert r["duration_s"] == 0.5 and r["error"] is None
+        assert set(m) <= set(r)                      # every metric lockstep.metrics returns
+        for k in m:
+            assert r[k] is not None and (isinstance(r[k], bool) or math.isfinite(r[k])), (k, r)
+    # the run reached the wall: the short scenario is not trivial
+    assert max(r["peak_slave_force"] for r in recs) > 0.01
+
+
+def _parse_cell(s):
+    if s == "":
+        return None
+    if s in ("true", "false"):
+        return s == "true"
+    for conv in (int, float):
+        try:
+            return conv(s)
+        except ValueError:
+            pass
+    return s
+
+
+def test_csv_matches_json(cli_run):
+    _, _, out = cli_run
+    recs = _strict_json(out / "results.json")
+    rows = list(csv.DictReader(io.StringIO((out / "results.csv").read_text(encoding="utf-8"))))
+    assert len(rows) == len(recs)
+    for row, rec in zip(rows, recs):
+        assert list(row) == list(rec)
+        for k in rec:
+            assert _parse_cell(row[k]) == rec[k], k
+
+
+def test_seeds_distinct_and_a_point_reruns_alone(cli_run):
+    _, _, out = cli_run
+    recs = _strict_json(out / "results.json")
+    seeds = [r["seed"] for r in recs]
+    assert len(set(seeds)) == len(seeds)
+    # a point's seed depends on the base seed and the point only, not on the rest of the grid
+    alone = sweep.grid_points(short_base(), ["c"], [5.0], [0.2])
+    in_grid = next(r["seed"] for r in recs if (r["arch"], r["delay_ms"], r["loss"]) == ("c", 5.0, 0.2))
+    assert [p[3] for p in alone] == [in_grid]
+    other = dataclasses.replace(short_base(), seed=2)
+    assert not set(seeds) & {p[3] for p in sweep.grid_points(other, ARCHS, DELAYS, LOSSES)}
+    # re-run one lossy point by hand, straight through the lockstep runner: the same metrics
+    r = next(r for r in recs if r["arch"] == "a" and r["delay_ms"] == 5.0 and r["loss"] == 0.2)
+    link = LinkParams(delay_ms=5.0, loss_prob=0.2)
+    sc = dataclasses.replace(short_base(), arch="a", seed=r["seed"], to_slave=link, to_master=link)
+    m, _ = lockstep.metrics(sc, lockstep.run(sc))
+    for k, v in m.items():
+        assert r[k] == v, k
+
+
+def test_two_workers_give_the_same_results(cli_run, tmp_path):
+    _, _, out = cli_run
+    one = _strict_json(out / "results.json")
+    two = sweep.run_sweep(short_base(), ARCHS, DELAYS, LOSSES, workers=2, out_dir=tmp_path / "w2", progress=False,
+                          plots=False)
+    assert strip(two) == strip(one)
+    assert strip(_strict_json(tmp_path / "w2" / "results.json")) == strip(one)
+    assert _strict_json(tmp_path / "w2" / "sweep.json")["workers"] == 2
+
+
+def test_spawned_workers_give_the_same_results(monkeypatch):
+    """The fallback start method (no fork: macOS, Windows, a threaded caller) gives the same records."""
+    base = apply_overrides(short_base(), ["duration_s=0.3"])
+    grid = (["a", "b"], [0.0, 5.0], [0.2])
+    here = sweep.run_sweep(base, *grid, workers=1, progress=False)
+    monkeypatch.setattr(sweep, "start_method", lambda: "spawn")
+    assert strip(sweep.run_sweep(base, *grid, workers=2, progress=False)) == strip(here)
+
+
+@pytest.mark.parametrize("argv, needle", [
+    (["--set", "slave.nonsense_key=1"], "nonsense_key"),
+    (["--arch", "a,x"], "'x'"),
+    (["--delay-ms", "0,soon"], "'soon'"),
+    (["--loss", "1.5"], "1.5"),
+    (["--delay-ms", "0,1e6"], "delay_ms"),
+    (["--workers", "0"], "--workers"),
+])
+def test_bad_arguments_exit_2_naming_them(argv, needle, tmp_path, capsys):
+    out = tmp_path / "never"
+    assert cli.main(["sweep", "--out", str(out), *argv]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("teleop: error: ") and needle in err[0]
+    assert not out.exists()                            # nothing ran, no folder
+
+
+def test_failing_run_is_recorded_not_fatal(monkeypatch, tmp_path):
+    real = sweep._simulate
+
+    def flaky(sc):
+        if sc.arch == "c" and sc.to_slave.delay_ms == 5.0 and sc.to_master.loss_prob == 0.2:
+            raise RuntimeError("solver exploded")
+        return real(sc)
+
+    monkeypatch.setattr(sweep, "_simulate", flaky)
+    base = apply_overrides(short_base(), ["duration_s=0.05"])
+    recs = sweep.run_sweep(base, ARCHS, DELAYS, LOSSES, workers=1, out_dir=tmp_path / "r", progress=False,
+                           plots=False)
+    assert len(recs) == len(GRID)
+    bad = [r for r in recs if r["error"]]
+    assert len(bad) == 1 and bad[0]["arch"] == "c" and bad[0]["delay_ms"] == 5.0 and bad[0]["loss"] == 0.2
+    assert bad[0]["stable"] is False and "solver exploded" in bad[0]["error"]
+    assert bad[0]["rms_position_error"] is None          # no value, but the column exists
+    assert all(r["stable"] is True for r in recs if not r["error"])
+    report = (tmp_path / "r" / "report.md").read_text(encoding="utf-8")
+    assert "## Failed runs" in report and "solver exploded" in report
+    assert json.loads((tmp_path / "r" / "sweep.json").read_text())["n_failed"] == 1
+
+
+def test_impossible_scenario_is_rejected_before_any_run(tmp_path, capsys):
+    """A link period that differs from the control period is a configuration error: exit 2, nothing run."""
+    out = tmp_path / "r"
+    code = cli.main(["sweep", "--arch", "b", "--delay-ms", "0,1", "--loss", "0", "--set", "duration_s=0.05",
+                     "--set", "to_master.dt_s=2e-4", "--workers", "2", "--out", str(out), "--no-progress"])
+    assert code == 2
+    assert "to_master.dt_s" in capsys.readouterr().err
+    assert not (out / "results.json").exists()
+
+
+@pytest.mark.skipif(sweep.start_method() != "fork", reason="needs forked workers to inherit the patched runner")
+def test_dead_worker_does_not_kill_the_sweep(monkeypatch, tmp_path):
+    def crash(sc):
+        if sc.arch == "c":
+            os._exit(3)                                  # a crash below Python: the worker process is gone
+        return {"rms_position_error": 0.0, "stable": True}, {"rms_position_error": "rad"}
+
+    monkeypatch.setattr(sweep, "_simulate", crash)
+    recs = sweep.run_sweep(short_base(), ["a", "c"], [0, 1, 2, 3], [0], workers=2, out_dir=tmp_path / "r",
+                           progress=False)
+    assert len(recs) == 8 and [r["arch"] for r in recs] == ["a"] * 4 + ["c"] * 4
+    for r in recs[4:]:
+        assert r["stable"] is False and "BrokenProcessPool" in r["error"]
+    assert all(r["stable"] is True or "BrokenProcessPool" in r["error"] for r in recs[:4])
+    assert (tmp_path / "r" / "report.md").exists() and (tmp_path / "r" / "stable.png").exists()
+
+
+def test_report_names_the_stability_boundary(monkeypatch, tmp_path):
+    def fake(sc):
+        d, x = sc.to_slave.delay_ms, sc.to_slave.loss_prob
+        stable = sc.arch == "c" or d < (20.0 if x == 0 else 10.0) or (sc.arch == "b" and d == 100.0)
+        return {"rms_position_error": d * 1e-4, "peak_slave_force": 0.02, "stable": stable}, \
+            {"rms_position_error": "rad", "peak_slave_force": "N·m", "stable": "bool"}
+
+    monkeypatch.setattr(sweep, "_simulate", fake)
+    recs = sweep.run_sweep(BilateralScenario(), ["a", "b", "c"], [0, 5, 10, 20, 100], [0, 0.1], workers=1,
+                           out_dir=tmp_path / "r", progress=False, plots=False)
+    report = (tmp_path / "r" / "report.md").read_text(encoding="utf-8")
+    assert "| a (force-position) | 20 ms | 10 ms |" in report
+    assert ("| b (force-hybrid reflex) | 20 ms (not monotonic: not stable at 20 ms) "
+            "| 10 ms (not monotonic: not stable at 10, 20 ms) |") in report
+    assert "| c (task-based) | stable throughout | stable throughout |" in report
+    assert "### a, loss 0.1: stability boundary 10 ms" in report
+    assert "rms_position_error [mrad]" in report and "peak_slave_force [mN·m]" in report
+    table = sweep.summary_table(recs)
+    assert [line.split()[:3] for line in table.splitlines()[2:]] == [["a", "20", "ms"], ["b", "20", "ms*"],
+                                                                      ["c", "-", "-"]]
+
+
+def test_progress_bar_tty_and_log(monkeypatch):
+    log = io.StringIO()
+    p = sweep.Progress(40, stream=log)
+    for _ in range(40):
+        p.update()
+    lines = log.getvalue().splitlines()
+    assert len(lines) == 10 and lines[-1].split()[2] == "40/40" and "ETA" in lines[0]
+
+    class Tty(io.StringIO):
+        def isatty(self):
+            return True
+
+    tty = Tty()
+    p = sweep.Progress(3, stream=tty)
+    for _ in range(3):
+        p.update()
+    text = tty.getvalue()
+    assert text.count("\r") == 4 and text.endswith("3/3 100% elapsed 0:00 ETA 0:00\n")
+
+
+def test_cli_default_grid_is_the_modules():
+    args = cli.build_parser().parse_args(["sweep"])
+    assert args.arch.split(",") == list(sweep.DEFAULT_ARCHS)
+    assert [float(v) for v in args.delay_ms.split(",")] == list(sweep.DEFAULT_DELAYS_MS)
+    assert [float(v) for v in args.loss.split(",")] == list(sweep.DEFAULT_LOSSES)
+    assert sweep.DEFAULT_DELAYS_MS == (0, 1, 5, 10, 20, 50, 100, 200, 500)
+    assert sweep.DEFAULT_LOSSES == (0, 0.1, 0.3)
