@@ -1,0 +1,434 @@
+"""common.runtime: clocks, real-time setup, the telemetry recorder and the Rerun sink.
+
+The timing tests use generous bounds (shared, noisy 2-vCPU machines). The Rerun tests write .rrd files into a
+temporary folder and check them with the ``rerun`` CLI from the venv; XDG_* point at the temporary folder and
+``CI=1`` is passed to the CLI (in rerun 0.41 that is what switches the CLI's analytics off; RERUN_ANALYTICS is not
+read), so nothing is written to $HOME.
+"""
+
+from __future__ import annotations
+
+import gc
+import os
+import subprocess
+import sys
+import time
+import tracemalloc
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from common.runtime import clock as clock_mod
+from common.runtime import (
+    LockstepClock,
+    RealtimeClock,
+    Recorder,
+    RerunSink,
+    TelemetryProcess,
+    gc_freeze_after_setup,
+    realtime_setup,
+    realtime_teardown,
+)
+
+CHANNELS = [
+    "position/measured", "position/reference", "velocity/measured", "force/estimated", "force/measured",
+    "force/reference", "control/u", "control/sigma", "timing/lateness_us", "timing/busy_us", "link/age_ms",
+    "link/stale",
+]
+
+
+# -- LockstepClock -------------------------------------------------------------------------------------------
+
+def test_lockstep_clock_counts_ticks_without_sleeping():
+    c = LockstepClock(1e-4)
+    assert c.tick == -1
+    t0 = time.perf_counter()
+    returns = [c.wait() for _ in range(10_000)]
+    assert time.perf_counter() - t0 < 1.0  # 10 000 periods of 0.1 ms would be 1 s of sleeping
+    assert set(returns) == {1}
+    assert c.tick == 9_999 and c.ticks == 10_000
+    assert c.t_s == pytest.approx(0.9999)
+    s = c.stats()
+    assert s["ticks"] == 10_000 and s["misses"] == 0 and s["miss_fraction"] == 0.0
+
+
+def test_clocks_share_the_interface():
+    rt, ls = RealtimeClock(1e-3), LockstepClock(1e-3)
+    for name in ("wait", "stats", "reset_stats", "tick", "t_s", "period_s", "period_ns", "deadline_ns"):
+        assert hasattr(rt, name) and hasattr(ls, name), name
+    assert set(rt.stats()) == set(ls.stats())
+
+
+@pytest.mark.parametrize("bad", [0.0, -1e-3, float("nan"), float("inf")])
+def test_clocks_reject_bad_periods(bad):
+    with pytest.raises(ValueError):
+        RealtimeClock(bad)
+    with pytest.raises(ValueError):
+        LockstepClock(bad)
+
+
+# -- RealtimeClock -------------------------------------------------------------------------------------------
+
+def test_realtime_clock_1khz_average_period_and_tick_accounting():
+    period = 1e-3
+    c = RealtimeClock(period)
+    first = c.wait()  # 1, unless the very first wake-up was already more than a period late
+    t_first = time.monotonic()
+    n = 0
+    while time.monotonic() - t_first < 0.5:
+        n += c.wait()
+    elapsed = time.monotonic() - t_first
+    # Average period from the tick count: within 5 % (ticks are counted against wall time, skipped ones too).
+    assert n / (elapsed / period) == pytest.approx(1.0, abs=0.05)
+    # Deadlines sit on the absolute grid: the deadline is exactly tick periods after the first one.
+    assert c.deadline_ns - c._start_ns == c.tick * c.period_ns
+    assert c.ticks == n + first == c.tick + 1
+    s = c.stats()
+    assert s["wakes"] + s["skipped"] == s["ticks"]
+    assert 0.0 <= s["lateness_p50_us"] <= s["lateness_p99_us"] <= s["lateness_max_us"]
+    assert s["lateness_max_us"] < period * 1e6  # lateness is measured against the deadline actually served
+
+
+def test_realtime_clock_skips_ahead_after_a_stall():
+    period = 1e-3
+    c = RealtimeClock(period)
+    for _ in range(20):
+        c.wait()
+    tick_before = c.tick
+    t_stall = time.monotonic()
+    time.sleep(0.005)  # a deliberate 5 ms stall of the loop body
+    n = c.wait()
+    t_after = time.monotonic()
+    assert n > 1
+    assert c.overruns >= 1
+    # The ticks returned cover the wall time that passed: about 5-6 periods, never fewer than the stall.
+    assert 5 <= n <= round((t_after - t_stall) / period) + 2
+    assert c.tick == tick_before + n
+    # ...and it keeps going on the same grid afterwards.
+    assert c.wait() >= 1
+    assert (c.deadline_ns - c.phase_ns) % c.period_ns == 0
+
+
+def test_realtime_clock_total_ticks_match_elapsed_time_with_stalls():
+    period = 1e-3
+    c = RealtimeClock(period)
+    c.wait()
+    t0 = time.monotonic_ns()
+    start_tick = c.tick
+    total = 0
+    for i in range(300):
+        if i % 50 == 25:
+            time.sleep(0.004)
+        total += c.wait()
+    elapsed_ticks = (time.monotonic_ns() - t0) / c.period_ns
+    assert c.tick - start_tick == total
+    assert abs(total - elapsed_ticks) <= 2
+
+
+def test_realtime_clock_phase_offsets_the_grid():
+    period = 1e-3
+    a, b = RealtimeClock(period, 0.0), RealtimeClock(period, period / 2)
+    a.wait()
+    b.wait()
+    assert a.deadline_ns % a.period_ns == 0
+    assert b.deadline_ns % b.period_ns == b.period_ns // 2
+    assert RealtimeClock(period, 1.25 * period).phase_ns == a.period_ns // 4  # phase is taken modulo the period
+
+
+def test_realtime_clock_counts_late_ticks(monkeypatch):
+    """Lateness above the threshold counts as a miss: make the sleep itself overshoot by 0.7 periods."""
+    period_ns = 1_000_000
+    c = RealtimeClock(period_ns / 1e9)
+    real_sleep = c._sleep_until
+    monkeypatch.setattr(c, "_sleep_until", lambda d: real_sleep(d + 7 * period_ns // 10))
+    for _ in range(10):
+        c.wait()
+    s = c.stats()
+    assert s["late"] >= 8  # the odd one may be an oversleep on a loaded machine
+    assert s["misses"] >= s["late"]
+    assert s["lateness_p50_us"] >= 650.0
+
+
+# -- realtime_setup ------------------------------------------------------------------------------------------
+
+def test_realtime_setup_turns_failures_into_warnings(monkeypatch, tmp_path):
+    def refuse(*_a, **_k):
+        raise PermissionError(1, "Operation not permitted")
+
+    monkeypatch.setattr(os, "sched_setscheduler", refuse)
+    monkeypatch.setattr(clock_mod, "_mlockall", lambda flags: 1)  # EPERM
+    monkeypatch.setattr(clock_mod, "_DMA_FD", None)
+    warnings = realtime_setup(priority=80, lock_memory=True, timer_slack_ns=None,
+                              dma_latency_path=str(tmp_path / "no_such_device"))
+    assert isinstance(warnings, list) and all(isinstance(w, str) for w in warnings)
+    text = "\n".join(warnings)
+    assert "SCHED_FIFO" in text and "PermissionError" in text
+    assert "no_such_device" in text
+    assert "mlockall" in text
+    assert clock_mod._DMA_FD is None
+    assert os.sched_getscheduler(0) == os.SCHED_OTHER  # nothing changed for this (the test) thread
+
+
+def test_realtime_setup_holds_the_latency_request_open(monkeypatch, tmp_path):
+    monkeypatch.setattr(os, "sched_setscheduler", lambda *a: None)  # keep the test thread SCHED_OTHER
+    monkeypatch.setattr(clock_mod, "_DMA_FD", None)
+    dev = tmp_path / "cpu_dma_latency"
+    dev.write_bytes(b"")
+    warnings = realtime_setup(lock_memory=False, dma_latency_path=str(dev))
+    try:
+        assert warnings == []
+        assert dev.read_bytes() == b"\x00\x00\x00\x00"  # 0 as a native 32-bit int
+        fd = clock_mod._DMA_FD
+        assert fd is not None
+        os.fstat(fd)  # still open
+    finally:
+        realtime_teardown()
+    assert clock_mod._DMA_FD is None
+    with pytest.raises(OSError):
+        os.fstat(fd)
+
+
+def test_timer_slack_is_set_and_restored():
+    import ctypes
+
+    libc = clock_mod._LIBC
+    get = lambda: libc.prctl(clock_mod._PR_GET_TIMERSLACK, 0, 0, 0, 0)  # noqa: E731
+    before = get()
+    try:
+        assert clock_mod.set_timer_slack(1) is None
+        assert get() == 1
+    finally:
+        libc.prctl(clock_mod._PR_SET_TIMERSLACK, ctypes.c_ulong(before), 0, 0, 0)
+    assert get() == before
+
+
+def test_gc_freeze_after_setup_freezes_and_can_disable():
+    was_enabled = gc.isenabled()
+    try:
+        assert gc_freeze_after_setup(disable=True) > 0
+        assert gc.get_freeze_count() > 0 and not gc.isenabled()
+        assert clock_mod.gc_collect_young() >= 0
+    finally:
+        gc.unfreeze()
+        if was_enabled:
+            gc.enable()
+
+
+# -- Recorder ------------------------------------------------------------------------------------------------
+
+def test_recorder_round_trip():
+    r = Recorder(CHANNELS, 100)
+    rows = [(k, tuple(float(k * 100 + j) for j in range(len(CHANNELS)))) for k in range(37)]
+    for k, vals in rows:
+        assert r.record(k, vals)
+    assert len(r) == 37
+    out = r.flush()
+    assert set(out) == {"tick", *CHANNELS}
+    assert out["tick"].dtype == np.int64 and out["force/estimated"].dtype == np.float64
+    np.testing.assert_array_equal(out["tick"], np.arange(37))
+    for j, name in enumerate(CHANNELS):
+        np.testing.assert_array_equal(out[name], [vals[j] for _, vals in rows])
+    assert len(r) == 0 and r.flush()["tick"].size == 0
+    # the flushed arrays are copies: later records do not change them
+    r.record(99, (0.0,) * len(CHANNELS))
+    assert out["tick"][0] == 0
+
+
+def test_recorder_overflow_drops_and_counts_never_grows():
+    r = Recorder(["a", "b"], 10)
+    accepted = [r.record(k, (float(k), -float(k))) for k in range(25)]
+    assert accepted == [True] * 10 + [False] * 15
+    assert r.dropped == 15 and len(r) == 10 and r.capacity == 10
+    out = r.flush()
+    np.testing.assert_array_equal(out["tick"], np.arange(10))  # the oldest rows are kept, contiguous
+    assert r.record(100, (1.0, 2.0)) and r.dropped == 15
+
+
+def test_recorder_rejects_bad_rows_and_channels():
+    r = Recorder(["a", "b"], 4)
+    with pytest.raises(ValueError):
+        r.record(0, (1.0,))
+    with pytest.raises(ValueError):
+        Recorder(["a", "a"], 4)
+    with pytest.raises(ValueError):
+        Recorder(["tick"], 4)
+    with pytest.raises(ValueError):
+        Recorder(["a"], 0)
+
+
+def test_recorder_record_does_not_allocate():
+    r = Recorder(CHANNELS, 1 << 17)  # room for all 100k rows: every record takes the write path
+    vals = tuple(float(j) for j in range(len(CHANNELS)))
+    for k in range(1000):  # warm up
+        r.record(k, vals)
+    r.flush()
+    record = r.record
+    tracemalloc.start()
+    try:
+        base, _ = tracemalloc.get_traced_memory()
+        for k in range(100_000):
+            record(k, vals)
+        after, peak = tracemalloc.get_traced_memory()
+    finally:
+        tracemalloc.stop()
+    assert len(r) == 100_000 and r.dropped == 0
+    assert after - base < 4096  # flat: no lasting allocation per record
+    assert peak - base < 64 * 1024
+    # the full-buffer path does not allocate either
+    small = Recorder(CHANNELS, 16)
+    tracemalloc.start()
+    try:
+        base, _ = tracemalloc.get_traced_memory()
+        for k in range(100_000):
+            small.record(k, vals)
+        after, _ = tracemalloc.get_traced_memory()
+    finally:
+        tracemalloc.stop()
+    assert small.dropped == 100_000 - 16 and after - base < 4096
+
+
+def test_recorder_record_is_fast():
+    r = Recorder(CHANNELS, 1 << 17)
+    vals = tuple(float(j) for j in range(len(CHANNELS)))
+    record = r.record
+    best = float("inf")
+    for _ in range(5):
+        r.flush()
+        t0 = time.perf_counter()
+        for k in range(20_000):
+            record(k, vals)
+        best = min(best, (time.perf_counter() - t0) / 20_000)
+    assert best < 10e-6  # target < 2 us; 10 us bound for a loaded shared machine
+
+
+# -- RerunSink -----------------------------------------------------------------------------------------------
+
+RERUN_CLI = Path(sys.executable).with_name("rerun")
+
+
+@pytest.fixture
+def rerun_env(tmp_path, monkeypatch):
+    for var in ("XDG_CONFIG_HOME", "XDG_DATA_HOME", "XDG_CACHE_HOME"):
+        monkeypatch.setenv(var, str(tmp_path / var.lower()))
+    monkeypatch.setenv("RERUN_ANALYTICS", "0")
+    env = dict(os.environ, CI="1")
+    return tmp_path, env
+
+
+def _rerun(env, *args) -> subprocess.CompletedProcess:
+    if not RERUN_CLI.exists():
+        pytest.skip(f"rerun CLI not found at {RERUN_CLI}")
+    return subprocess.run([str(RERUN_CLI), *args], env=env, capture_output=True, text=True, timeout=120)
+
+
+def _batches(n_batches, rows, dt_s=1e-4):
+    r = Recorder(CHANNELS, rows)
+    for b in range(n_batches):
+        for k in range(b * rows, (b + 1) * rows):
+            r.record(k, tuple(np.sin(k * dt_s * (j + 1)) for j in range(len(CHANNELS))))
+        yield r.flush()
+
+
+def test_rerun_sink_save_writes_a_valid_rrd_with_the_entity_paths(rerun_env):
+    tmp_path, env = rerun_env
+    path = tmp_path / "master.rrd"
+    sink = RerunSink("rec-test-1", "teleop_test", "master", "save", path=str(path))
+    assert sink.mode == "save" and sink.warnings == []
+    assert sink.send_blueprint()
+    for batch in _batches(3, 500):
+        assert sink.send(batch, batch["tick"], 1e-4)
+    sink.close()
+    assert sink.errors == 0 and sink.batches_sent == 3 and sink.rows_sent == 1500
+    assert path.stat().st_size > 0
+    verify = _rerun(env, "rrd", "verify", str(path))
+    assert verify.returncode == 0, verify.stderr
+    printed = _rerun(env, "rrd", "print", "-v", str(path))
+    assert printed.returncode == 0, printed.stderr
+    for name in CHANNELS:
+        assert f"/master/{name}" in printed.stdout
+    assert "rec-test-1" in printed.stdout and "Blueprint" in printed.stdout
+
+
+def test_two_sinks_share_one_recording_id(rerun_env):
+    tmp_path, env = rerun_env
+    sinks = {side: RerunSink("shared-rec-42", "teleop_test", side, "save", path=str(tmp_path / f"{side}.rrd"))
+             for side in ("master", "slave")}
+    for batch in _batches(2, 250):
+        for sink in sinks.values():
+            assert sink.send(batch, batch["tick"], 1e-4)
+    for sink in sinks.values():
+        sink.close()
+    for side in ("master", "slave"):
+        f = tmp_path / f"{side}.rrd"
+        assert _rerun(env, "rrd", "verify", str(f)).returncode == 0
+        out = _rerun(env, "rrd", "print", "-v", str(f)).stdout
+        assert "shared-rec-42" in out
+        assert f"/{side}/force/estimated" in out
+        other = "slave" if side == "master" else "master"
+        assert f"/{other}/" not in out
+
+
+def test_rerun_sink_never_raises_into_the_loop(rerun_env):
+    tmp_path, _ = rerun_env
+    sink = RerunSink("rec-err", "teleop_test", "slave", "save", path=str(tmp_path / "s.rrd"))
+    bad = {"position/measured": np.zeros(3)}
+    assert sink.send(bad, np.arange(5), 1e-4) is False  # length mismatch inside rerun
+    assert sink.send(bad, np.arange(5), 1e-4) is False
+    assert sink.errors == 2
+    assert len([w for w in sink.warnings if "send failed" in w]) == 1  # reported once
+    assert sink.send({"position/measured": np.zeros(5)}, np.arange(5), 1e-4) is True
+    sink.close()
+    sink.close()  # idempotent
+    assert sink.send({"position/measured": np.zeros(5)}, np.arange(5), 1e-4) is False  # closed: no-op
+
+
+def test_rerun_sink_off_and_spawn_fallback(rerun_env, monkeypatch):
+    tmp_path, _ = rerun_env
+    off = RerunSink("r", "a", "master", "off")
+    assert not off.enabled and off.send({"x": np.zeros(2)}, np.arange(2), 1e-4) is False
+    off.close()
+    monkeypatch.delenv("DISPLAY", raising=False)
+    monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
+    sp = RerunSink("r", "a", "master", "spawn", path=str(tmp_path / "spawned.rrd"))
+    assert sp.mode == "save" and any("spawn" in w for w in sp.warnings)
+    assert sp.send({"x": np.zeros(2)}, np.arange(2), 1e-4)
+    sp.close()
+    assert (tmp_path / "spawned.rrd").stat().st_size > 0
+    with pytest.raises(ValueError):
+        RerunSink("r", "a", "master", "bogus")
+
+
+# -- TelemetryProcess ----------------------------------------------------------------------------------------
+
+def test_telemetry_process_sends_every_row_from_a_child(rerun_env):
+    tmp_path, env = rerun_env
+    path = tmp_path / "slave.rrd"
+    tp = TelemetryProcess(CHANNELS, 4096, 1e-4, interval_s=0.02, blueprint=True,
+                          recording_id="tp-rec", app_id="teleop_test", side="slave", mode="save", path=str(path))
+    assert tp.warnings == [] and tp.alive
+    vals = tuple(float(j) for j in range(len(CHANNELS)))
+    for k in range(12_000):
+        while not tp.record(k, vals):  # the ring is 4096 rows: wait for the child instead of dropping
+            tp.dropped -= 1
+            time.sleep(0.005)
+    final = tp.close()
+    assert final == {"recorded": 12_000, "sent": 12_000, "errors": 0, "dropped": 0, "alive": False}
+    assert tp.warnings == []
+    assert _rerun(env, "rrd", "verify", str(path)).returncode == 0
+    out = _rerun(env, "rrd", "print", "-v", str(path)).stdout
+    assert "tp-rec" in out and "/slave/link/age_ms" in out
+    assert tp.close() == final  # idempotent
+
+
+def test_telemetry_process_drops_when_the_child_lags(rerun_env):
+    tmp_path, _ = rerun_env
+    tp = TelemetryProcess(["a", "b"], 100, 1e-3, interval_s=30.0,
+                          recording_id="tp2", app_id="teleop_test", side="master", mode="save",
+                          path=str(tmp_path / "m.rrd"))
+    t0 = time.monotonic()
+    accepted = sum(tp.record(k, (1.0, 2.0)) for k in range(1000))
+    assert accepted <= 100 + 1 and tp.dropped == 1000 - accepted  # at most one drain pass in between
+    final = tp.close()
+    assert final["sent"] == accepted and final["dropped"] == 1000 - accepted
+    assert time.monotonic() - t0 < 20.0  # close does not wait out the 30 s interval
