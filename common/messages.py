@@ -446,6 +446,29 @@ def encode(msg: Message, key: bytes | None = None) -> bytes:
     return payload + _mac(key, payload)
 
 
+def encode_master_fields(sender: str, epoch: int, seq: int, sent_tick: int, send_time_s: float, position: float,
+                         velocity: float, force: float, flags: int = 0, key: bytes | None = None) -> bytes:
+    """The frame :func:`encode` makes of ``MasterMsg(...)`` with these fields, without building the message.
+
+    For the sender's own 10 kHz loop, whose fields come from its own state: constructing (and so validating)
+    a message costs ~10 us there. The caller guarantees what the constructor would check (finite floats in
+    range, ints in range, a valid sender); receivers validate every frame anyway. A test checks that the bytes
+    equal ``encode(MasterMsg(...))``.
+    """
+    payload = _packb([MASTER_TAG, SCHEMA_VERSION, sender, epoch, seq, sent_tick, float(send_time_s),
+                      float(position), float(velocity), float(force), flags])
+    return payload if key is None else payload + _mac(key, payload)
+
+
+def encode_slave_fields(sender: str, epoch: int, seq: int, sent_tick: int, send_time_s: float, position: float,
+                        velocity: float, force: float, force_limit: float, mode: int, flags: int = 0,
+                        key: bytes | None = None) -> bytes:
+    """As :func:`encode_master_fields`, for ``SlaveMsg``."""
+    payload = _packb([SLAVE_TAG, SCHEMA_VERSION, sender, epoch, seq, sent_tick, float(send_time_s),
+                      float(position), float(velocity), float(force), float(force_limit), mode, flags])
+    return payload if key is None else payload + _mac(key, payload)
+
+
 # ------------------------------------------------------------------------------------------- decoding
 
 _unpackb = msgpack.unpackb

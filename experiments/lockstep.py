@@ -26,20 +26,15 @@ window is judged on its second half.
 
 from __future__ import annotations
 
-import dataclasses
 import math
 
 import numpy as np
 
-from common.bilateral import TaskLaw, TaskParams
-from common.environment import HandParams, WallParams, keyframes
-from common.params import ConfigError, Params, param
-from link.model import Link, LinkParams
+from link.model import Link
 from link.receiver import Receiver
-from master.side import MasterParams, MasterSide
-from slave.side import SlaveParams, SlaveSide
-
-ARCHS = ("a", "b", "c")
+from link.scenario import ARCHS, BilateralScenario, task_law  # noqa: F401  (re-exported)
+from master.side import MasterSide
+from slave.side import SlaveSide
 
 #: 'stable' bounds for a PEA slave (SI): beyond the PEA's stroke (T_em 150 V / k = 73 um) and far beyond
 #: any force the scaled experiments reach (the RE-40 slave keeps |x| < 100 rad, |F| < 10 N·m).
@@ -47,67 +42,11 @@ PEA_POSITION_BOUND_M = 1e-4
 PEA_FORCE_BOUND_N = 100.0
 
 
-def _push_hold_retract() -> HandParams:
-    return HandParams(stiffness=0.5, damping=0.01,
-                      intent=keyframes((0.0, 1.0, 4.0, 6.0, 9.0, 10.0), (0.0, 0.0, 1.25, 1.25, 0.0, 0.0)))
-
-
-@dataclasses.dataclass(frozen=True)
-class BilateralScenario(Params):
-    """One bilateral run: both sides, the link and the run's length."""
-
-    arch: str = param("b", help="a: force-position, b: force-hybrid reflex, c: task-based", choices=ARCHS)
-    dt_s: float = param(1e-4, unit="s", help="control period of both sides", min=0.0, min_exclusive=True)
-    duration_s: float = param(10.0, unit="s", help="simulated time", min=0.0, min_exclusive=True)
-    seed: int = param(1, unit="1", help="seed of the link's random numbers", min=0)
-    alpha: float = param(1.0, unit="rad/rad", help="position scaling x_s = alpha x_m (5.7)", min=0.0,
-                         min_exclusive=True)
-    beta: float = param(1.0, unit="N·m/N·m", help="force scaling F_m = -beta F_s (5.8)", min=0.0,
-                        min_exclusive=True)
-    master: MasterParams = param(factory=lambda: MasterParams(hand=_push_hold_retract()), help="master side")
-    slave: SlaveParams = param(factory=SlaveParams, help="slave side")
-    task: TaskParams = param(factory=TaskParams, help="task-based law (architecture c)")
-    task_damping_estimate: float = param(0.5, unit="N·m·s/rad",
-                                         help="b_hat of both sides' environments in B_t (architecture c)",
-                                         min=0.0, min_exclusive=True)
-    to_slave: LinkParams = param(factory=LinkParams, help="link master -> slave")
-    to_master: LinkParams = param(factory=LinkParams, help="link slave -> master")
-    hold_window_s: tuple[float, ...] = param((4.5, 6.0), unit="s",
-                                             help="(start, end) of the contact hold used by 'stable'")
-
-    def check(self) -> None:
-        if len(self.hold_window_s) != 2 or not self.hold_window_s[0] < self.hold_window_s[1]:
-            raise ConfigError("BilateralScenario.hold_window_s: must be (start, end) with start < end")
-        if self.duration_s < self.dt_s:
-            raise ConfigError(f"BilateralScenario.duration_s ({self.duration_s} s) is shorter than one tick "
-                              f"({self.dt_s} s)")
-        for name in ("to_slave", "to_master"):
-            lp = getattr(self, name)
-            if abs(lp.dt_s - self.dt_s) > 1e-15:
-                raise ConfigError(f"BilateralScenario.{name}.dt_s ({lp.dt_s} s) must equal dt_s ({self.dt_s} s): "
-                                  f"the link is stepped once per control tick")
-
-
-def _task_law(sc: BilateralScenario, me: int) -> TaskLaw:
-    mp = sc.master.plant
-    if sc.slave.plant_kind == "pea":
-        # the PEA slave: its nominal mass and T_em, its voltage range and its environment's damping estimate
-        ms, gs, lo, hi = sc.slave.law_plant()
-        return TaskLaw(sc.task, me, [mp.inertia_kgm2, ms], [mp.torque_constant_nm_per_a, gs],
-                       [sc.task_damping_estimate, sc.slave.pea_task_damping_estimate], [1.0, sc.alpha],
-                       [1.0, sc.beta], sc.dt_s, [(-mp.current_limit_a, mp.current_limit_a), (lo, hi)])
-    sp = sc.slave.plant
-    return TaskLaw(sc.task, me, [mp.inertia_kgm2, sp.inertia_kgm2],
-                   [mp.torque_constant_nm_per_a, sp.torque_constant_nm_per_a],
-                   [sc.task_damping_estimate] * 2, [1.0, sc.alpha], [1.0, sc.beta], sc.dt_s,
-                   [(-mp.current_limit_a, mp.current_limit_a), (-sp.current_limit_a, sp.current_limit_a)])
-
-
 def run(sc: BilateralScenario) -> dict[str, np.ndarray]:
     """Run the scenario; return the recorded true signals (one row per tick)."""
     dt = sc.dt_s
-    task_m = _task_law(sc, 0) if sc.arch == "c" else None
-    task_s = _task_law(sc, 1) if sc.arch == "c" else None
+    task_m = task_law(sc, 0) if sc.arch == "c" else None
+    task_s = task_law(sc, 1) if sc.arch == "c" else None
     m = MasterSide(sc.master, sc.arch, dt, sc.beta, task_m)
     s = SlaveSide(sc.slave, sc.arch, dt, sc.alpha, task_s, seed=sc.seed)   # seed: the PEA's sensor noise
     l_ms = Link(sc.to_slave, seed=2 * sc.seed)

@@ -11,28 +11,12 @@ operator feels from the device is ``-F_m`` and the bilateral goal is ``F_m = -be
 
 from __future__ import annotations
 
-import dataclasses
-
-from common.bilateral import MasterForceLaw, PeerSample, TaskLaw, TaskParams
-from common.environment import HandParams, evaluate
-from common.observers import ForceObserver, ObserverParams, ObserverState
-from common.params import Params, param
-from common.plants import DCMotorParams, PlantState, dc_motor
-from common.sensors import Encoder, EncoderParams
-from common.smc import SMFCParams
-
-
-@dataclasses.dataclass(frozen=True)
-class MasterParams(Params):
-    """Everything on the master's side."""
-
-    plant: DCMotorParams = param(factory=DCMotorParams, help="the master device (RE-40, Table A.1)")
-    encoder: EncoderParams = param(factory=EncoderParams, help="the master's encoder")
-    observer: ObserverParams = param(factory=ObserverParams, help="external torque observer (3.34-3.35)")
-    hand: HandParams = param(factory=HandParams, help="the operator's hand and what it intends")
-    force_law: SMFCParams = param(factory=lambda: SMFCParams(d_per_s=300.0, damping_estimate=0.5, lam=1.0,
-                                                             sigma_dot_cutoff_rad_s=300.0),
-                                  help="SMFC tracking -beta F_s (architectures a, b)")
+from common.bilateral import MasterForceLaw, PeerSample, TaskLaw
+from common.environment import evaluate
+from common.observers import ForceObserver, ObserverState
+from common.sides import MasterParams  # noqa: F401  (re-exported: the side builds from it)
+from common.plants import PlantState, dc_motor
+from common.sensors import Encoder
 
 
 class MasterSide:
@@ -69,8 +53,15 @@ class MasterSide:
         xh, vh = evaluate(h.intent, t)
         return h.stiffness * (xh - self.state.x) + h.damping * (vh - self.state.v)
 
+    def true_force(self, t: float) -> float:
+        """True force of the master on its environment (the hand), N·m: the operator feels its opposite."""
+        return -self.hand_force_on_device(t)
+
     def hold_step(self, tick: int) -> None:
-        """A tick the loop missed (overrun): the plant moves on with the held current, as hardware would."""
+        """A tick the loop missed (overrun): the plant moves on with the held current, as hardware would, and
+        the encoder and observer keep sampling so the observer's differences stay one tick wide."""
+        self.x_meas = self.encoder.read(self.state.x)
+        self.f_hat = self.observer.step(self.obs_state, self.x_meas, self.u)
         xh, vh = evaluate(self.p.hand.intent, tick * self.dt)
         self.plant.step(self.state, self.u, 0.0, xh, vh)
 

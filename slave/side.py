@@ -31,89 +31,14 @@ import dataclasses
 import numpy as np
 
 from common.bilateral import PeerSample, SlaveHybridLaw, SlavePositionLaw, TaskLaw
-from common.environment import WallParams, constant, evaluate
-from common.observers import ForceObserver, ObserverParams, ObserverState
-from common.params import Params, param
-from common.plants import DCMotorParams, PEAParams, PEAPlant, PlantState, dc_motor, pea_mechanics
-from common.sensors import Encoder, EncoderParams, NoisySensor, NoisySensorParams
-from common.smc import SMHCParams, SMMRC, SMMRCParams, SMPCParams, SMPEEParams, SlopeParams
-
-PLANT_KINDS = ("re40", "pea")
-
-# SMPC gains for the RE-40 with its 2000-count encoder (tuned on the default sweep scenario, see README):
-# stiffer for pure position tracking (architecture a); softer inside the hybrid cascade, whose force loop
-# runs through the position loop and limit-cycles with the stiffer set.
-_PC = SMPCParams(c_per_s=100.0, slope=SlopeParams(d0_per_s=150.0), lam=0.03, deriv_cutoff_rad_s=400.0)
-_PC_HYBRID = SMPCParams(c_per_s=60.0, slope=SlopeParams(d0_per_s=100.0), lam=0.03, deriv_cutoff_rad_s=400.0)
-
-#: Wall stiffness the PEA hybrid defaults are scaled for (N/m): a stiff load cell / sample, 12.5x the PEA's own
-#: 8e6 N/m, so that nanometre motions give forces the load cell resolves (the scaled experiments move the tip
-#: by tens of nm; see experiments/ch5_scaled.py).
-PEA_WALL_STIFFNESS = 1.0e8
-
-#: SMPC (3.19) for the PEA (= experiments/pea_presets.PEA_SMPC).
-PEA_PC = SMPCParams(c_per_s=1.5e5, slope=SlopeParams(kind="none", d0_per_s=1.0e5), lam=1.0,
-                    deriv_cutoff_rad_s=3000.0)
-
-#: SMMRC (3.51) dictating the nominal model (A.2.11) to the hysteretic PEA (= pea_presets.PEA_SMMRC).
-PEA_MRC = SMMRCParams(c_per_s=1.0e9, d_per_s=1.0e5, lam=1.0, deriv_cutoff_rad_s=3000.0,
-                      use_contact_force=True, limit_v=60.0)
-
-
-def pea_hybrid(wall_stiffness: float = PEA_WALL_STIFFNESS, margin_mode: str = "loaded") -> SMHCParams:
-    """The PEA's SMHC (chapter 4's tuning, experiments/ch4.PEA_SMPEE) scaled to the wall stiffness (N/m)."""
-    return SMHCParams(position=PEA_PC, estimator=SMPEEParams(
-        d_per_s=1000.0, stiffness_estimate=10.0 * wall_stiffness, sigma_dot_cutoff_rad_s=300.0,
-        margin_gain=0.1 / wall_stiffness, margin_mode=margin_mode))
-
-
-@dataclasses.dataclass(frozen=True)
-class SlaveParams(Params):
-    """Everything on the slave's side. The ``wall`` and ``force_limit`` are in the slave's units: rad and
-    N·m/rad, N·m for the RE-40; m and N/m, N for the PEA (see :func:`pea_slave` for PEA defaults)."""
-
-    plant_kind: str = param("re40", help="the slave device: re40 (A.3) | pea (A.4, scaled experiments)",
-                            choices=PLANT_KINDS)
-    plant: DCMotorParams = param(factory=DCMotorParams, help="the slave device (RE-40, Table A.1)")
-    encoder: EncoderParams = param(factory=EncoderParams, help="the slave's encoder")
-    observer: ObserverParams = param(factory=ObserverParams, help="external torque observer (3.34-3.35)")
-    wall: WallParams = param(factory=WallParams, help="the environment: a unilateral spring-damper wall")
-    force_limit: float = param(0.03, unit="N·m (re40) or N (pea)",
-                               help="the reflex's contact force limit (architecture b)", min=0.0, min_exclusive=True)
-    position_law: SMPCParams = param(factory=lambda: _PC, help="SMPC tracking alpha x_m (architecture a)")
-    hybrid: SMHCParams = param(factory=lambda: SMHCParams(position=_PC_HYBRID, estimator=SMPEEParams(
-        d_per_s=2000.0, stiffness_estimate=200.0, margin_gain=0.2, margin_mode="loaded")), help="the SMHC reflex (architecture b)")
-    # -- the PEA slave (plant_kind = "pea") --
-    pea: PEAParams = param(factory=PEAParams, help="the PEA slave (Table A.2, Bouc-Wen hysteresis on)")
-    strain_gauge: NoisySensorParams = param(factory=lambda: NoisySensorParams(noise_std=0.1e-9, seed=11),
-                                            help="the PEA's strain gauge (m); 0.1 nm noise (THESIS-NOTES)")
-    load_cell: NoisySensorParams = param(factory=lambda: NoisySensorParams(noise_std=2e-3, seed=12),
-                                         help="the load cell against the PEA's tip (N, force on the environment)")
-    pea_smmrc: SMMRCParams = param(factory=lambda: PEA_MRC, help="SMMRC (3.51) dictating the nominal PEA")
-    pea_use_smmrc: bool = param(True, help="run the SMMRC under the PEA's law (Section 4.4 does)")
-    pea_position_law: SMPCParams = param(factory=lambda: PEA_PC, help="PEA SMPC tracking alpha x_m (a)")
-    pea_hybrid: SMHCParams = param(factory=pea_hybrid,
-                                   help="PEA SMHC reflex (b); its estimator is scaled to PEA_WALL_STIFFNESS")
-    pea_task_damping_estimate: float = param(5.0, unit="N·s/m",
-                                             help="b_hat of the PEA's environment in B_t's force row (c)",
-                                             min=0.0, min_exclusive=True)
-
-    def law_plant(self) -> tuple[float, float, float, float]:
-        """What the laws invert and clip to: ``(mass, input_gain, u_min, u_max)`` of the nominal slave."""
-        if self.plant_kind == "pea":
-            mech = pea_mechanics(self.pea)
-            return mech.mass, mech.input_gain, mech.u_min, mech.u_max
-        mp = self.plant
-        return mp.inertia_kgm2, mp.torque_constant_nm_per_a, -mp.current_limit_a, mp.current_limit_a
-
-
-def pea_slave(wall: WallParams | None = None, force_limit: float = 1.0, **kw) -> SlaveParams:
-    """A PEA slave with its defaults; the hybrid estimator is rescaled to ``wall``'s stiffness."""
-    if wall is None:
-        wall = WallParams(side=1, stiffness=PEA_WALL_STIFFNESS, damping=0.0, position=constant(10e-9))
-    kw.setdefault("pea_hybrid", pea_hybrid(wall.stiffness if wall.stiffness > 0 else PEA_WALL_STIFFNESS))
-    return SlaveParams(plant_kind="pea", wall=wall, force_limit=force_limit, **kw)
-
+from common.environment import evaluate
+from common.observers import ForceObserver, ObserverState
+from common.plants import PEAPlant, PlantState, dc_motor, pea_mechanics
+from common.sensors import Encoder, NoisySensor
+# the parameters live in common/sides.py (shared with the master's process); re-exported here
+from common.sides import (PEA_MRC, PEA_PC, PEA_WALL_STIFFNESS, PLANT_KINDS, SlaveParams,  # noqa: F401
+                          pea_hybrid, pea_slave)
+from common.smc import SMMRC
 
 def _mix_seed(run_seed: int, sensor_seed: int) -> int:
     return int(np.random.SeedSequence([int(run_seed), int(sensor_seed)]).generate_state(1)[0])
@@ -162,7 +87,23 @@ class SlaveSide:
             raise ValueError(f"unknown architecture {arch!r}")
         self.law_state = self.law.new_state()
         self.f_hat = 0.0
+        self.x_meas = 0.0
+        self.alpha = alpha
+        self.force_limit = p.force_limit
         self.seq = 0
+
+    def true_force(self, t: float) -> float:
+        """True force on the environment (what the metrics use)."""
+        return self.contact_force(t)
+
+    def hold_step(self, tick: int) -> None:
+        """A tick the loop missed (overrun): the plant moves on with the held input, as hardware would, and
+        the RE-40's encoder and observer keep sampling so the observer's differences stay one tick wide."""
+        if not self.pea:
+            self.x_meas = self.encoder.read(self.state.x)
+            self.f_hat = self.observer.step(self.obs_state, self.x_meas, self.u)
+        xw, vw = self.wall_at(tick * self.dt)
+        self.plant.step(self.state, self.u, 0.0, 0.0, 0.0, xw, vw)
 
     def wall_at(self, t: float) -> tuple[float, float]:
         return evaluate(self.p.wall.position, t)
@@ -194,6 +135,7 @@ class SlaveSide:
         self.u = self.plant.step(self.state, u, 0.0, 0.0, 0.0, xw, vw)
         self.u_in = self.u
         self.f_hat = f_hat
+        self.x_meas = x_meas
         self.seq += 1
         return PeerSample(self.seq, tick, x_meas, 0.0, f_hat, mode)
 
@@ -223,5 +165,6 @@ class SlaveSide:
         self.u = self.plant.step(self.state, u_in + self.u_mr, 0.0, 0.0, 0.0, xw, vw)
         self.u_in = self.u - self.u_mr
         self.f_hat = f_meas
+        self.x_meas = x_meas
         self.seq += 1
         return PeerSample(self.seq, tick, x_meas, 0.0, f_meas, mode)

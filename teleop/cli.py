@@ -28,7 +28,6 @@ from typing import Callable, Sequence
 from common.params import ConfigError
 
 #: The experiment run by ``teleop demo`` (until the demo starts the distributed processes).
-DEMO_EXPERIMENT = "fig4.5"
 
 PROG = "teleop"
 _MAX_METRIC_LINES = 40
@@ -252,18 +251,32 @@ def _add_scenario(sub: argparse._SubParsersAction) -> None:
 
 
 def _cmd_demo(args: argparse.Namespace) -> int:
-    return _run_and_report(DEMO_EXPERIMENT, args.out, None, ())
+    from teleop.demo import run_demo
+    return run_demo(out=args.out, scenario=args.scenario, overrides=args.overrides, duration_s=args.duration_s,
+                    rerun=args.rerun)
 
 
 def _add_demo(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("demo", help=f"run the demonstration (currently experiment {DEMO_EXPERIMENT})",
-                       description=f"Run the demonstration: for now the experiment {DEMO_EXPERIMENT} with its "
-                                   f"default scenario; prints its summary and the run folder.",
-                       epilog="exit status: 0 every claim passed, 1 a claim failed, 2 configuration error",
+    p = sub.add_parser("demo", help="the main job: master and slave as two processes over Zenoh on loopback",
+                       description="Start the slave and the master as separate OS processes on loopback over real "
+                                   "Zenoh, run the demo scenario (the operator pushes the slave into a wall under "
+                                   "the force-hybrid reflex, 20 ms one-way delay and 1 % loss each way, 15 s), "
+                                   "stream telemetry to Rerun (a viewer is spawned when a display and the viewer "
+                                   "are available, else .rrd files are saved), print one summary of both sides "
+                                   "and the run folder.",
+                       epilog="exit status: 0 both processes ran and wrote their summaries, 1 otherwise, 2 "
+                              "configuration error. The run folder holds master/ and slave/ (summary.json, "
+                              "records.npz, .rrd, process.log) and metrics.json (both sides aligned by tick).",
                        formatter_class=_Formatter)
     p.add_argument("--out", metavar="DIR", default=None,
-                   help=f"run folder to write. Default: runs/{DEMO_EXPERIMENT}-YYYYmmdd-HHMMSS in the current "
-                        f"directory")
+                   help="run folder to write. Default: runs/demo-YYYYmmdd-HHMMSS in the current directory")
+    p.add_argument("--scenario", metavar="FILE.toml", default=None,
+                   help="scenario for both processes. Default: the packaged experiments/scenarios/demo.toml")
+    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE", help=_SET_HELP)
+    p.add_argument("--duration-s", type=float, default=None, help="run time in s. Default: the scenario's (15 s)")
+    p.add_argument("--rerun", default=None, metavar="MODE",
+                   help="spawn | save | off for both processes. Default: spawn when a display and the viewer "
+                        "exist, else save")
     p.set_defaults(func=_cmd_demo)
 
 

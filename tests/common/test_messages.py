@@ -554,3 +554,19 @@ def test_field_bounds_match_the_specification():
         assert M.FIELD_BOUNDS[name] == bounds, name
     for name in ("position", "velocity", "force", "force_limit"):
         assert max(abs(b) for b in M.FIELD_BOUNDS[name]) <= 1e6
+
+
+def test_fast_field_encoders_equal_the_message_encoders():
+    """The loop's allocation-free encoders produce exactly the frames of encode(Msg(...))."""
+    from common.messages import encode_master_fields, encode_slave_fields
+    key = b"k" * 32
+    m = MasterMsg(sender="master", epoch=7, seq=9, sent_tick=11, send_time_s=1.5, position=0.25, velocity=-1.0,
+                  force=3, flags=2)
+    for k in (None, key):
+        assert encode_master_fields("master", 7, 9, 11, 1.5, 0.25, -1.0, 3, 2, k) == encode(m, k)
+    s = SlaveMsg(sender="slave", epoch=7, seq=9, sent_tick=11, send_time_s=1.5, position=0.25, velocity=-1.0,
+                 force=3.0, force_limit=0.03, mode=1, flags=0)
+    for k in (None, key):
+        assert encode_slave_fields("slave", 7, 9, 11, 1.5, 0.25, -1.0, 3.0, 0.03, 1, 0, k) == encode(s, k)
+        assert decode(encode_slave_fields("slave", 7, 9, 11, 1.5, 0.25, -1.0, 3.0, 0.03, 1, 0, k),
+                      key=k) == s

@@ -38,7 +38,7 @@ def toys():
     with framework.isolated_registry():
         framework.register(Experiment("fig3.10", "Toy ten", "3.10", CliScenario(), cli_run))
         framework.register(Experiment("fig3.2", "Toy two", "3.2-3.3", CliScenario(), cli_run))
-        framework.register(Experiment(cli.DEMO_EXPERIMENT, "Toy demo", "4.5", CliScenario(), cli_run))
+        framework.register(Experiment("fig4.5", "Toy demo", "4.5", CliScenario(), cli_run))
         yield
 
 
@@ -143,13 +143,6 @@ def test_scenario_show_is_toml(toys, capsys):
     assert cli.main(["scenario", "show", "fig3.2", "--set", "motor.inertia_kgm2=0.25", "--set", "mode=force"]) == 0
     d = tomllib.loads(capsys.readouterr().out)
     assert d == {"error_rad": 0.001, "mode": "force", "motor": {"inertia_kgm2": 0.25}}
-
-
-def test_demo_runs_demo_experiment(toys, tmp_path, capsys):
-    assert cli.main(["demo", "--out", str(tmp_path / "d")]) == 0
-    out = capsys.readouterr().out
-    assert "experiment fig4.5: Toy demo" in out
-    assert out.splitlines()[-1] == f"run folder: {tmp_path / 'd'}"
 
 
 def test_subcommand_help_mentions_units_and_defaults(capsys):

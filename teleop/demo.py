@@ -1,0 +1,168 @@
+"""``teleop demo`` (``make demo``): master and slave as two OS processes on loopback over real Zenoh.
+
+Runs the demo scenario (``experiments/scenarios/demo.toml``: the operator pushes the slave into a wall under
+the force-hybrid reflex, 20 ms one-way delay and 1 % loss each way, 15 s), with telemetry saved as Rerun
+recordings (or streamed to a viewer it spawns when a display and the viewer are available), then prints one
+summary of both sides and ``run folder: PATH``.
+
+The two processes share a start instant on CLOCK_MONOTONIC, so their ticks line up and the bilateral metrics
+can be computed from both sides' records after the run (``PATH/metrics.json``).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import time
+import uuid
+from importlib import resources
+from pathlib import Path
+
+import numpy as np
+
+
+def default_scenario_path() -> Path:
+    return Path(str(resources.files("experiments") / "scenarios" / "demo.toml"))
+
+
+def _free_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _viewer_available() -> bool:
+    return bool(os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")) and shutil.which("rerun") is not None
+
+
+def run_demo(out: Path | None = None, scenario: str | None = None, overrides=(), duration_s: float | None = None,
+             rerun: str | None = None, extra_args=(), timeout_s: float = 150.0, quiet: bool = False) -> int:
+    out = Path(out or f"runs/demo-{time.strftime('%Y%m%d-%H%M%S')}")
+    out.mkdir(parents=True, exist_ok=True)
+    scenario = scenario or str(default_scenario_path())
+    port = _free_port()
+    endpoint = f"tcp/127.0.0.1:{port}"
+    rec_id = f"teleop-demo-{uuid.uuid4().hex[:8]}"
+    session = f"demo{uuid.uuid4().hex[:8]}"
+    start_at = time.monotonic() + 4.0      # both processes start tick 0 at this instant
+    if rerun is None:
+        rerun = "spawn" if _viewer_available() else "save"
+    common = ["--scenario", scenario, "--session", session, "--recording-id", rec_id, "--start-at", repr(start_at)]
+    for o in overrides:
+        common += ["--set", o]
+    if duration_s is not None:
+        common += ["--duration-s", repr(duration_s)]
+    common += list(extra_args)
+    procs = {}
+    logs = {}
+    for role in ("slave", "master"):
+        (out / role).mkdir(exist_ok=True)
+        side_rerun = rerun if rerun != "save" else f"save={out / role / (role + '.rrd')}"
+        args = [sys.executable, "-m", role, *common, "--out", str(out / role), "--rerun", side_rerun]
+        args += ["--listen", endpoint] if role == "slave" else ["--connect", endpoint]
+        logs[role] = open(out / role / "process.log", "w")
+        procs[role] = subprocess.Popen(args, stdout=logs[role], stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL)
+        if role == "slave":
+            time.sleep(0.3)
+    if not quiet:
+        print(f"demo: slave pid {procs['slave'].pid} listening on {endpoint}, master pid {procs['master'].pid}; "
+              f"running {duration_s or 'the scenario duration'} s (Ctrl-C stops both)", flush=True)
+    rc = _wait(procs, timeout_s)
+    for f in logs.values():
+        f.close()
+    return _report(out, procs, rc, quiet)
+
+
+def _wait(procs: dict, timeout_s: float) -> dict:
+    end = time.monotonic() + timeout_s
+    try:
+        while time.monotonic() < end and any(p.poll() is None for p in procs.values()):
+            time.sleep(0.1)
+    except KeyboardInterrupt:
+        for p in procs.values():
+            if p.poll() is None:
+                p.send_signal(signal.SIGINT)
+    for p in procs.values():
+        if p.poll() is None:
+            p.terminate()
+    deadline = time.monotonic() + 10
+    for p in procs.values():
+        try:
+            p.wait(timeout=max(0.1, deadline - time.monotonic()))
+        except subprocess.TimeoutExpired:
+            p.kill()
+            p.wait()
+    return {r: p.returncode for r, p in procs.items()}
+
+
+def merged_records(out: Path) -> dict | None:
+    """Both sides' records aligned on their shared tick numbers, in the lockstep runner's layout."""
+    try:
+        m = dict(np.load(out / "master" / "records.npz"))
+        s = dict(np.load(out / "slave" / "records.npz"))
+    except (OSError, ValueError):
+        return None
+    ticks = np.intersect1d(m["tick"], s["tick"])
+    if ticks.size == 0:
+        return None
+    im = np.searchsorted(m["tick"], ticks)
+    is_ = np.searchsorted(s["tick"], ticks)
+    return {"t": (ticks - ticks[0]) * 1e-4, "x_m": m["position/true"][im], "x_s": s["position/true"][is_],
+            "f_m": m["force/true"][im], "f_s": s["force/true"][is_], "u_m": m["control/u"][im],
+            "u_s": s["control/u"][is_], "mode": s["control/mode"][is_]}
+
+
+def _report(out: Path, procs: dict, rc: dict, quiet: bool) -> int:
+    sums = {}
+    for role in ("master", "slave"):
+        try:
+            sums[role] = json.loads((out / role / "summary.json").read_text())
+        except (OSError, ValueError):
+            sums[role] = None
+    metrics = None
+    rec = merged_records(out)
+    if rec is not None:
+        from common.config import load_toml, merge
+        from experiments.lockstep import BilateralScenario, metrics as bilateral_metrics
+        try:
+            sc = merge(BilateralScenario(), load_toml(out / "slave" / "scenario.toml"))
+            metrics, units = bilateral_metrics(sc, rec)
+            (out / "metrics.json").write_text(json.dumps({"metrics": metrics, "units": units}, indent=2))
+        except Exception as e:  # a report problem must not hide the run
+            metrics = {"error": str(e)}
+    if not quiet:
+        print("")
+        print(f"{'':28}{'master':>18}{'slave':>18}")
+        for label, key in (("pid", "pid"), ("zenoh id", "zenoh_id"), ("messages sent", "messages_sent"),
+                           ("messages received", "messages_received"), ("rejected", "messages_rejected"),
+                           ("lost (sequence gaps)", "messages_lost"), ("deadline-miss ratio", "deadline_miss_ratio"),
+                           ("safe-state entries", "safe_state_entries")):
+            row = []
+            for role in ("master", "slave"):
+                v = (sums.get(role) or {}).get(key, "-")
+                if isinstance(v, float):
+                    v = f"{v:.4f}"
+                row.append(str(v)[:16])
+            print(f"{label:28}{row[0]:>18}{row[1]:>18}")
+        for role in ("master", "slave"):
+            age = ((sums.get(role) or {}).get("one_way_age_ms") or {})
+            if age.get("p50") is not None:
+                print(f"{role} one-way age of received data: p50 {age['p50']:.2f} ms, p99 {age['p99']:.2f} ms")
+        if metrics and "error" not in metrics:
+            print(f"bilateral (true signals, both sides aligned by tick): RMS position error "
+                  f"{metrics['rms_position_error'] * 1e3:.2f} mrad, RMS force error {metrics['rms_force_error'] * 1e3:.2f}"
+                  f" mN·m, peak slave force {metrics['peak_slave_force'] * 1e3:.2f} mN·m (limit "
+                  f"{metrics['force_limit'] * 1e3:.1f}), steady contact {metrics['steady_contact_force'] * 1e3:.2f} mN·m,"
+                  f" stable {metrics['stable']}")
+        rrds = sorted(str(p) for p in out.rglob("*.rrd"))
+        if rrds:
+            print("Rerun recordings (open both together: rerun " + " ".join(rrds) + ")")
+        print(f"exit codes: master {rc.get('master')}, slave {rc.get('slave')}")
+        print(f"run folder: {out}")
+    ok = all(v == 0 for v in rc.values()) and all(sums.values())
+    return 0 if ok else 1

@@ -1,0 +1,66 @@
+"""The main job: master and slave as two real OS processes over Zenoh on loopback (a short run)."""
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[2]
+RERUN = Path(sys.executable).with_name("rerun")
+
+
+@pytest.fixture(scope="module")
+def demo(tmp_path_factory):
+    out = tmp_path_factory.mktemp("demo") / "run"
+    env = dict(os.environ, CI="1", XDG_CONFIG_HOME=str(out.parent / "xdg"), XDG_DATA_HOME=str(out.parent / "xdg"),
+               XDG_CACHE_HOME=str(out.parent / "xdg"))
+    p = subprocess.run([sys.executable, "-m", "teleop.cli", "demo", "--out", str(out), "--duration-s", "6",
+                        "--rerun", "save"], capture_output=True, text=True, timeout=120, cwd=ROOT, env=env)
+    return p, out
+
+
+def test_demo_exits_zero_and_names_its_run_folder(demo):
+    p, out = demo
+    assert p.returncode == 0, p.stdout + p.stderr
+    assert p.stdout.strip().splitlines()[-1] == f"run folder: {out}"
+
+
+def test_both_sides_ran_as_separate_processes_and_exchanged(demo):
+    _, out = demo
+    m = json.loads((out / "master" / "summary.json").read_text())
+    s = json.loads((out / "slave" / "summary.json").read_text())
+    assert m["pid"] != s["pid"] and m["zenoh_id"] and s["zenoh_id"] and m["zenoh_id"] != s["zenoh_id"]
+    # at 10 kHz for 6 s, even a loaded machine delivers tens of thousands of messages each way
+    assert m["messages_received"] > 10_000 and s["messages_received"] > 10_000
+    assert m["messages_rejected"] == 0 and s["messages_rejected"] == 0
+
+
+def test_the_reflex_holds_across_processes(demo):
+    """20 ms each way, 1 % loss: the slave's contact force stays bounded by its reflex limit."""
+    _, out = demo
+    met = json.loads((out / "metrics.json").read_text())["metrics"]
+    assert met["peak_slave_force"] <= 1.7 * met["force_limit"]
+    assert met["peak_slave_force"] > 0.5 * met["force_limit"]      # the operator did push the slave into the wall
+
+
+def test_recordings_verify_and_hold_both_sides(demo):
+    _, out = demo
+    rrds = sorted(out.rglob("*.rrd"))
+    assert len(rrds) == 2
+    env = dict(os.environ, CI="1")
+    v = subprocess.run([str(RERUN), "rrd", "verify", *map(str, rrds)], capture_output=True, text=True, env=env,
+                       timeout=60)
+    assert v.returncode == 0, v.stderr
+    text = "".join(subprocess.run([str(RERUN), "rrd", "print", "-v", str(f)], capture_output=True, text=True,
+                                  env=env, timeout=60).stdout for f in rrds)
+    assert "/master/position/true" in text and "/slave/force/true" in text
+
+
+def test_no_process_left_behind(demo):
+    _, out = demo
+    pids = [json.loads((out / r / "summary.json").read_text())["pid"] for r in ("master", "slave")]
+    for pid in pids:
+        assert not Path(f"/proc/{pid}").exists()
