@@ -183,6 +183,8 @@ def _run(role, build_side, scenario_cls, args) -> int:
     # 95 %) and throttling stopped both for up to 50 ms, during which the plants ran on with held inputs.
     k_master, k_slave = keys(args.session)
     pub, sub = (k_master, k_slave) if role == "master" else (k_slave, k_master)
+    if node_params.placement == "relay":
+        pub = pub.replace("/state", "/raw")      # the relay forwards raw -> state with the impairment
     transport = ZenohTransport(zcfg, pub, sub)
     if not args.no_realtime:
         for w in realtime_setup(priority=LOOP_PRIORITY):
