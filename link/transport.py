@@ -4,8 +4,8 @@ A node's loop is ``read -> update -> write`` at up to 10 kHz. It sees the networ
 :class:`Transport`:
 
 * ``publish(frame)`` hands one encoded frame (bytes from :func:`common.messages.encode`) to the transport and
-  returns at once; it never waits for the network (Zenoh's congestion control is ``DROP``: under congestion the
-  frame is dropped, not queued behind the loop).
+  returns at once; it never waits for the network (Zenoh's congestion control is ``DROP``: when the transmit
+  queue stays full for :data:`DROP_WAIT_US` the frame is dropped, not queued behind the loop).
 * ``drain()`` returns every frame received since the previous call, oldest first, and never blocks. Frames wait
   in a bounded buffer of ``capacity`` frames; when more pile up (the loop stalled), the **oldest** are dropped
   and counted in ``dropped_overflow`` (newest-wins: :class:`link.receiver.Receiver` only wants the newest
@@ -31,7 +31,17 @@ Zenoh configuration (:class:`ZenohEndpointConfig`, :func:`build_zenoh_config`)
     listens on ``tcp/[::]:0``, every interface on a random port). Key expressions come from :func:`keys`:
     ``teleop/<session>/master/state`` and ``teleop/<session>/slave/state``.
 
-Measured on a 2-vCPU machine (``python -m link.zenoh_probe``): see the module docstring there.
+Routers
+    Two *peers* whose only connection is a router do not hear each other (Zenoh 1.10, default peer-to-peer
+    routing, gossip off: the router expects peers to connect to each other directly). Through a router, run the
+    nodes with ``mode = "client"`` (a client and a peer also work). Peer to peer needs no router: one side
+    listens, the other connects.
+
+Measured (``python -m link.zenoh_probe``, two processes, loopback, 70-byte frames, 2-vCPU machine shared with
+other jobs; ranges over runs): at 10 kHz the round trip is 85-106 us p50 and 0.3-2.2 ms p99 (one way 41-49 us
+p50), a publish costs 16-26 us of CPU and a received frame 29-39 us. At 1 kHz the per-frame costs are higher
+(publish 22-70 us, receive 40-108 us: threads wake from idle for every frame) and so is the round trip
+(99-295 us p50).
 """
 
 from __future__ import annotations
@@ -46,9 +56,12 @@ import threading
 import time
 import weakref
 from collections import deque
-from typing import NamedTuple, Protocol, runtime_checkable
+from typing import TYPE_CHECKING, NamedTuple, Protocol, runtime_checkable
 
 from common.params import ConfigError, Params, param
+
+if TYPE_CHECKING:
+    import zenoh
 
 __all__ = [
     "DEFAULT_CAPACITY",
@@ -178,7 +191,7 @@ def _import_zenoh():
     return zenoh
 
 
-def build_zenoh_config(cfg: ZenohEndpointConfig) -> tuple["zenoh.Config", list[str]]:  # noqa: F821
+def build_zenoh_config(cfg: ZenohEndpointConfig) -> tuple["zenoh.Config", list[str]]:
     """Build the :class:`zenoh.Config` for ``cfg``; return it with a list of warnings for the caller to print.
 
     Order: ``cfg.config_file`` (if any) is loaded, then ``mode``, multicast scouting off, gossip off, the

@@ -14,7 +14,11 @@ over ``tcp/127.0.0.1:<free port>`` (scouting off, explicit endpoints, the same p
 
 Times are taken in the subscriber callbacks (on the Zenoh thread), so they measure Zenoh plus the Python
 binding, not the polling period of a node loop (a 10 kHz loop adds up to 0.1 ms per hop).
-``--json`` prints the result as one JSON object (used by ``make bench``).
+``--json`` prints the result as one JSON object (used by ``make bench``). A run takes about
+``3 * count / rate_hz`` seconds plus one for start-up.
+
+Figures from a 2-vCPU machine shared with other jobs are in :mod:`link.transport`'s docstring; they move by a
+factor of two to three with the machine's load, so compare runs made side by side.
 """
 
 from __future__ import annotations

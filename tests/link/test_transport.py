@@ -273,9 +273,10 @@ def test_zenoh_two_sessions_exchange_both_ways(zpair):
     assert isinstance(a, Transport)
     assert a.zenoh_id != b.zenoh_id and len(a.zenoh_id) >= 16
     assert b.zenoh_id in a.peers() and a.zenoh_id in b.peers()
-    for i in range(20):
+    for i in range(20):                # one frame per 0.1 ms tick, as a node sends (not an unpaced burst)
         a.publish(b"a%d" % i)
         b.publish(b"b%d" % i)
+        time.sleep(1e-4)
     assert wait_until(lambda: b.pending >= 20 and a.pending >= 20, 3.0)
     assert b.drain() == [b"a%d" % i for i in range(20)]
     assert a.drain() == [b"b%d" % i for i in range(20)]
@@ -326,7 +327,7 @@ def test_zenoh_overflow_drops_oldest_and_counts(zpair):
     for i in range(n):                 # at the product's rate; b does not drain meanwhile
         a.publish(b"%04d" % i)
         time.sleep(1e-4)
-    wait_until(lambda: b.received >= n, 3.0)
+    wait_until(lambda: b.received >= n, 1.0)
     frames = b.drain()
     assert b.received >= 0.95 * n      # what zenoh delivered (a loaded machine may drop a few)
     assert len(frames) == 16 and b.dropped_overflow == b.received - 16
@@ -479,6 +480,8 @@ _SLAVE_SCRIPT = textwrap.dedent("""
     from link.transport import ZenohTransport, ZenohEndpointConfig, keys
     k = keys(sys.argv[2])
     t = ZenohTransport(ZenohEndpointConfig(connect=(sys.argv[1],)), k.slave, k.master)
+    if not t.wait_matched(10.0):      # the master's subscriber is known here: replies will not go nowhere
+        sys.exit(4)
     print("ready", t.zenoh_id, flush=True)
     deadline = time.monotonic() + 20
     while time.monotonic() < deadline:
