@@ -254,7 +254,7 @@ def _run(role, build_side, scenario_cls, args) -> int:
         summary = node.summary()
         summary.update({
             "side": role, "zenoh_id": transport.zenoh_id, "architecture": getattr(sc, "arch", None),
-            "duration_s": time.monotonic() - t_start, "ticks_run": k,
+            "duration_s": time.monotonic() - t_start, "ticks_run": k, "ticks_planned": n_ticks,
             "deadline_miss_ratio": cstats.get("miss_fraction"), "clock": cstats,
             "transport": transport.counters() if hasattr(transport, "counters") else None,
             "rerun": {"mode": mode, "file": path, "telemetry": tstats},

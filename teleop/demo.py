@@ -100,19 +100,25 @@ def _wait(procs: dict, timeout_s: float) -> dict:
     return {r: p.returncode for r, p in procs.items()}
 
 
-def merged_records(out: Path) -> dict | None:
-    """Both sides' records aligned on their shared tick numbers, in the lockstep runner's layout."""
+def merged_records(out: Path, dt_s: float = 1e-4, n_ticks: int | None = None) -> dict | None:
+    """Both sides' records aligned on their shared tick numbers, in the lockstep runner's layout.
+
+    ``t`` is the absolute scenario time ``tick * dt_s`` (both processes count ticks from the shared start
+    instant), so the scenario's windows apply unchanged; ticks from ``n_ticks`` on (the shutdown's safe-state
+    tail) are left out."""
     try:
         m = dict(np.load(out / "master" / "records.npz"))
         s = dict(np.load(out / "slave" / "records.npz"))
     except (OSError, ValueError):
         return None
     ticks = np.intersect1d(m["tick"], s["tick"])
+    if n_ticks is not None:
+        ticks = ticks[ticks < n_ticks]
     if ticks.size == 0:
         return None
     im = np.searchsorted(m["tick"], ticks)
     is_ = np.searchsorted(s["tick"], ticks)
-    return {"t": (ticks - ticks[0]) * 1e-4, "x_m": m["position/true"][im], "x_s": s["position/true"][is_],
+    return {"t": ticks * dt_s, "x_m": m["position/true"][im], "x_s": s["position/true"][is_],
             "f_m": m["force/true"][im], "f_s": s["force/true"][is_], "u_m": m["control/u"][im],
             "u_s": s["control/u"][is_], "mode": s["control/mode"][is_]}
 
@@ -125,12 +131,16 @@ def _report(out: Path, procs: dict, rc: dict, quiet: bool) -> int:
         except (OSError, ValueError):
             sums[role] = None
     metrics = None
-    rec = merged_records(out)
+    from common.config import load_toml, merge
+    from experiments.lockstep import BilateralScenario, metrics as bilateral_metrics
+    try:
+        sc = merge(BilateralScenario(), load_toml(out / "slave" / "scenario.toml"))
+        ran = min(int(sums[r]["ticks_planned"]) for r in ("master", "slave")) if all(sums.values()) else None
+        rec = merged_records(out, sc.dt_s, ran)
+    except Exception:
+        sc, rec = None, None
     if rec is not None:
-        from common.config import load_toml, merge
-        from experiments.lockstep import BilateralScenario, metrics as bilateral_metrics
         try:
-            sc = merge(BilateralScenario(), load_toml(out / "slave" / "scenario.toml"))
             metrics, units = bilateral_metrics(sc, rec)
             (out / "metrics.json").write_text(json.dumps({"metrics": metrics, "units": units}, indent=2))
         except Exception as e:  # a report problem must not hide the run

@@ -1,0 +1,232 @@
+"""Helpers for tests that run the master and slave as real OS processes (``python -m master|slave``).
+
+* :func:`free_port` -- a free TCP port on a loopback (or given) address;
+* :class:`Procs` -- starts side processes (and any other command), remembers every one, and in
+  :meth:`Procs.cleanup` kills and waits for each of them by its own pid (use it from a fixture finalizer, so
+  nothing is left behind when a test fails);
+* :func:`side_args` -- the command line of one side;
+* :func:`read_summary` / :func:`read_records` -- a side's ``summary.json`` / ``records.npz``;
+* :func:`garbage_frames` -- invalid frames of several kinds (random bytes, truncated, NaN, wrong types...);
+* run as a script (``python tests/link/proc_helpers.py garbage ...``): a Zenoh publisher of those frames.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import random
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[2]
+DEMO_SCENARIO = ROOT / "experiments" / "scenarios" / "demo.toml"
+
+
+def free_port(host: str = "127.0.0.1") -> int:
+    """A TCP port nobody listens on right now on ``host`` (the OS picks it)."""
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind((host, 0))
+        return s.getsockname()[1]
+
+
+def child_env(tmp: Path | None = None) -> dict:
+    """Environment for child processes: the repo importable, single-threaded BLAS, Rerun quiet."""
+    env = dict(os.environ)
+    env["PYTHONPATH"] = str(ROOT) + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
+    env.update(CI="1", RERUN_ANALYTICS="0", OPENBLAS_NUM_THREADS="1", OMP_NUM_THREADS="1", MKL_NUM_THREADS="1")
+    if tmp is not None:
+        for k in ("XDG_CONFIG_HOME", "XDG_DATA_HOME", "XDG_CACHE_HOME"):
+            env[k] = str(tmp / "xdg")
+    return env
+
+
+def side_args(role: str, out: Path, session: str, *, listen: str | None = None, connect: str | None = None,
+              scenario: Path | str | None = DEMO_SCENARIO, overrides=(), duration_s: float | None = None,
+              start_at: float | None = None, rerun: str = "off", watchdog_ms: float | None = None,
+              realtime: bool = True, extra=()) -> list[str]:
+    """The command line of ``python -m ROLE`` with these options."""
+    a = [sys.executable, "-m", role, "--session", session, "--out", str(out), "--rerun", rerun]
+    if scenario is not None:
+        a += ["--scenario", str(scenario)]
+    for o in overrides:
+        a += ["--set", o]
+    if duration_s is not None:
+        a += ["--duration-s", repr(float(duration_s))]
+    if start_at is not None:
+        a += ["--start-at", repr(float(start_at))]
+    if listen:
+        a += ["--listen", listen]
+    if connect:
+        a += ["--connect", connect]
+    if watchdog_ms is not None:
+        a += ["--watchdog-ms", repr(float(watchdog_ms))]
+    if not realtime:
+        a.append("--no-realtime")
+    return a + list(extra)
+
+
+class Procs:
+    """Every process a test starts; :meth:`cleanup` ends each one (by its own pid) and waits for it."""
+
+    def __init__(self, env: dict | None = None):
+        self.env = env if env is not None else child_env()
+        self.procs: list[subprocess.Popen] = []
+        self.logs: list = []
+
+    def start(self, args: list[str], log: Path | None = None, prefix: list[str] = ()) -> subprocess.Popen:
+        """Start ``prefix + args`` (prefix e.g. ``["ip", "netns", "exec", "A"]``), output into ``log``."""
+        if log is not None:
+            log.parent.mkdir(parents=True, exist_ok=True)
+            fh = open(log, "w")
+            self.logs.append(fh)
+            out = fh
+        else:
+            out = subprocess.DEVNULL
+        p = subprocess.Popen(list(prefix) + list(args), stdout=out, stderr=subprocess.STDOUT,
+                             stdin=subprocess.DEVNULL, cwd=ROOT, env=self.env)
+        self.procs.append(p)
+        return p
+
+    def start_side(self, role: str, out: Path, session: str, prefix: list[str] = (), **kw) -> subprocess.Popen:
+        out.mkdir(parents=True, exist_ok=True)
+        return self.start(side_args(role, out, session, **kw), log=out / "process.log", prefix=prefix)
+
+    @staticmethod
+    def wait(p: subprocess.Popen, timeout_s: float) -> int:
+        """Wait for ``p``; on timeout interrupt it (SIGINT, then SIGKILL) and raise ``TimeoutError``."""
+        try:
+            return p.wait(timeout=timeout_s)
+        except subprocess.TimeoutExpired:
+            stop(p)
+            raise TimeoutError(f"pid {p.pid} ({' '.join(map(str, p.args[:4]))}) did not end within {timeout_s} s")
+
+    def wait_all(self, timeout_s: float) -> list[int]:
+        end = time.monotonic() + timeout_s
+        return [self.wait(p, max(0.1, end - time.monotonic())) for p in self.procs]
+
+    def cleanup(self) -> None:
+        for p in self.procs:
+            stop(p)
+        for fh in self.logs:
+            fh.close()
+        self.logs.clear()
+
+
+def stop(p: subprocess.Popen, grace_s: float = 5.0) -> None:
+    """End ``p`` if it still runs: SIGINT (the sides flush and exit), then SIGKILL; always reap it."""
+    if p.poll() is None:
+        try:
+            p.send_signal(signal.SIGINT)
+            p.wait(timeout=grace_s)
+        except subprocess.TimeoutExpired:
+            p.kill()
+    try:
+        p.wait(timeout=10)
+    except subprocess.TimeoutExpired:  # pragma: no cover - a process that survives SIGKILL
+        pass
+
+
+def kill_hard(p: subprocess.Popen) -> float:
+    """SIGKILL ``p`` (no flush, no goodbye), reap it; return the CLOCK_MONOTONIC time of the kill."""
+    t = time.monotonic()
+    p.kill()
+    p.wait(timeout=10)
+    return t
+
+
+def read_summary(out: Path) -> dict:
+    return json.loads((Path(out) / "summary.json").read_text())
+
+
+def read_records(out: Path) -> dict[str, np.ndarray]:
+    with np.load(Path(out) / "records.npz") as z:
+        return {k: z[k] for k in z.files}
+
+
+def log_text(out: Path) -> str:
+    try:
+        return (Path(out) / "process.log").read_text(errors="replace")[-4000:]
+    except OSError:
+        return "(no process.log)"
+
+
+# ------------------------------------------------------------------------------------------------ garbage
+def garbage_frames(rng: random.Random, epoch: int = 12345) -> list[tuple[str, bytes]]:
+    """One round of invalid frames for the slave's key (it expects MasterMsg), each with the reason it
+    should be rejected for."""
+    import msgpack
+
+    from common.messages import MASTER_TAG, SCHEMA_VERSION, SLAVE_TAG
+
+    def master(pos=0.1, vel=0.0, force=0.0, sender="evil", tag=MASTER_TAG, schema=SCHEMA_VERSION, seq=1):
+        return [tag, schema, sender, epoch, seq, seq, time.monotonic(), pos, vel, force, 0]
+
+    good = msgpack.packb(master(), use_bin_type=True)
+    frames = [
+        ("random", bytes(rng.getrandbits(8) for _ in range(rng.randint(13, 80)))),
+        ("too_short", b"\x9b\x01"),
+        ("truncated", good[: max(13, len(good) // 2)]),
+        ("non_finite", msgpack.packb(master(pos=float("nan")), use_bin_type=True)),
+        ("non_finite", msgpack.packb(master(force=float("inf")), use_bin_type=True)),
+        ("field_type", msgpack.packb(master(pos="0.1"), use_bin_type=True)),
+        ("field_type", msgpack.packb(master(vel=True), use_bin_type=True)),
+        ("out_of_range", msgpack.packb(master(pos=1e9), use_bin_type=True)),
+        ("wrong_type_tag", msgpack.packb(master(tag=7), use_bin_type=True)),
+        ("unexpected_type", msgpack.packb([SLAVE_TAG, SCHEMA_VERSION, "evil", epoch, 1, 1, 1.0, 0.0, 0.0, 0.0,
+                                           0.03, 0, 0], use_bin_type=True)),
+        ("schema_version", msgpack.packb(master(schema=99), use_bin_type=True)),
+        ("field_count", msgpack.packb(master()[:-2], use_bin_type=True)),
+        ("malformed", msgpack.packb({"tag": 1, "pos": 0.0}, use_bin_type=True) + b"\x00" * 12),
+        ("bad_sender", msgpack.packb(master(sender="a b"), use_bin_type=True)),
+        ("too_long", b"\x00" * 600),
+    ]
+    return frames
+
+
+def _garbage_main(argv: list[str]) -> int:
+    """``garbage --connect EP --key KEY --rate-hz R --duration-s D``: publish invalid frames on KEY."""
+    import argparse
+
+    sys.path.insert(0, str(ROOT))
+    from link.transport import ZenohEndpointConfig, ZenohTransport
+
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--connect", required=True)
+    ap.add_argument("--key", required=True)
+    ap.add_argument("--rate-hz", type=float, default=1000.0)
+    ap.add_argument("--duration-s", type=float, default=3.0)
+    ap.add_argument("--seed", type=int, default=7)
+    a = ap.parse_args(argv)
+    rng = random.Random(a.seed)
+    tr = ZenohTransport(ZenohEndpointConfig(connect=(a.connect,)), a.key, a.key + "/unused")
+    sent: dict[str, int] = {}
+    period = 1.0 / a.rate_hz
+    try:
+        time.sleep(0.5)                       # let the session connect
+        t_end = time.monotonic() + a.duration_s
+        nxt = time.monotonic()
+        while time.monotonic() < t_end:
+            for kind, f in garbage_frames(rng):
+                tr.publish(f)
+                sent[kind] = sent.get(kind, 0) + 1
+                nxt += period
+                delay = nxt - time.monotonic()
+                if delay > 0:
+                    time.sleep(delay)
+    finally:
+        tr.close()
+    print(json.dumps({"sent": sent, "total": sum(sent.values())}), flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    if len(sys.argv) > 1 and sys.argv[1] == "garbage":
+        sys.exit(_garbage_main(sys.argv[2:]))
+    print("usage: proc_helpers.py garbage --connect EP --key KEY [--rate-hz R] [--duration-s D]", file=sys.stderr)
+    sys.exit(2)
