@@ -329,7 +329,10 @@ def test_zenoh_overflow_drops_oldest_and_counts(zpair):
         time.sleep(1e-4)
     wait_until(lambda: b.received >= n, 1.0)
     frames = b.drain()
-    assert b.received >= 0.95 * n      # what zenoh delivered (a loaded machine may drop a few)
+    # what zenoh delivered: DROP congestion control sheds frames when the machine is busy (seen: 92 % while two
+    # SCHED_FIFO 10 kHz processes ran beside the suite); delivery rates belong to `make bench`, and this test
+    # is about the overflow rule below, which needs well over 16 frames to arrive
+    assert b.received >= 0.5 * n
     assert len(frames) == 16 and b.dropped_overflow == b.received - 16
     seqs = [int(f) for f in frames]
     assert seqs == sorted(seqs) and seqs[0] >= n - 16 - (n - b.received)   # the newest 16 survived
