@@ -2,6 +2,7 @@
 
 import json
 import os
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -33,8 +34,11 @@ def test_both_sides_ran_as_separate_processes_and_exchanged(demo):
     m = json.loads((out / "master" / "summary.json").read_text())
     s = json.loads((out / "slave" / "summary.json").read_text())
     assert m["pid"] != s["pid"] and m["zenoh_id"] and s["zenoh_id"] and m["zenoh_id"] != s["zenoh_id"]
-    # at 10 kHz for 6 s, even a loaded machine delivers tens of thousands of messages each way
-    assert m["messages_received"] > 10_000 and s["messages_received"] > 10_000
+    # 6 s of ticks at 10 kHz, published every node.exchange_every-th tick (the demo scenario's setting): even a
+    # loaded machine that misses a third of its deadlines delivers more than half of them each way
+    every = int(re.search(r"exchange_every\s*=\s*(\d+)", (out / "slave" / "scenario.toml").read_text()).group(1))
+    expected = 6.0 / 1e-4 / every
+    assert m["messages_received"] > 0.5 * expected and s["messages_received"] > 0.5 * expected
     assert m["messages_rejected"] == 0 and s["messages_rejected"] == 0
 
 
