@@ -41,15 +41,12 @@ import dataclasses
 import datetime as _dt
 import difflib
 import importlib
-import importlib.metadata
 import importlib.util
 import json
 import math
 import os
-import platform
 import re
 import socket
-import subprocess
 import time
 from pathlib import Path
 from typing import Any, Callable, Iterable, Iterator, Sequence
@@ -387,37 +384,7 @@ def _write_text(path: Path, text: str) -> None:
 # provenance
 
 
-_DISTS = ("numpy", "scipy", "matplotlib", "msgpack", "eclipse-zenoh", "rerun-sdk", "teleop-smc")
-_SOURCE_DIR = Path(__file__).resolve().parent.parent
-
-
-def _git(*args: str) -> str | None:
-    try:
-        p = subprocess.run(["git", "--no-optional-locks", "-C", str(_SOURCE_DIR), *args],
-                           capture_output=True, text=True, timeout=10)
-    except (OSError, subprocess.SubprocessError):
-        return None
-    return p.stdout.strip() if p.returncode == 0 else None
-
-
-def git_commit() -> dict | str:
-    """``{"sha": ..., "dirty": bool}`` of the project checkout, or ``"unknown"`` (not a git checkout,
-    no commit yet, or git missing).  Read-only: no index refresh is written."""
-    sha = _git("rev-parse", "--verify", "--quiet", "HEAD")
-    if not sha:
-        return "unknown"
-    status = _git("status", "--porcelain", "--untracked-files=no")
-    return {"sha": sha, "dirty": bool(status) if status is not None else "unknown"}
-
-
-def versions() -> dict[str, str]:
-    out = {"python": platform.python_version()}
-    for d in _DISTS:
-        try:
-            out[d] = importlib.metadata.version(d)
-        except importlib.metadata.PackageNotFoundError:
-            out[d] = "not installed"
-    return out
+from common.provenance import git_commit, versions  # noqa: E402  (one definition, shared with the processes)
 
 
 def _default_out_dir(name: str) -> Path:

@@ -31,6 +31,7 @@ import numpy as np
 
 from common.config import ConfigError, apply_overrides, dump_toml, load_toml, merge, to_dict
 from common.params import Params
+from common.provenance import git_commit, versions
 from link.node import Node, NodeParams
 
 #: Telemetry channels, one Rerun entity each under /<side>/ (the blueprint groups position, force, timing/link).
@@ -259,6 +260,7 @@ def _run(role, build_side, scenario_cls, args) -> int:
             "transport": transport.counters() if hasattr(transport, "counters") else None,
             "rerun": {"mode": mode, "file": path, "telemetry": tstats},
             "recorder_dropped": telemetry.recorder.dropped,
+            "commit": git_commit(), "versions": versions(),
         })
         recs = telemetry.records()
         if recs:
@@ -267,6 +269,11 @@ def _run(role, build_side, scenario_cls, args) -> int:
         transport.close()
         (out / "scenario.toml").write_text(dump_toml(to_dict(sc)))
         (out / "summary.json").write_text(json.dumps(_jsonable(summary), indent=2, allow_nan=False))
+        print(f"teleop-{role}: {summary['ticks_run']} ticks, deadline misses "
+              f"{100 * (summary['deadline_miss_ratio'] or 0):.1f} %, received {summary['messages_received']} "
+              f"messages; summary: {out / 'summary.json'}", flush=True)
+        if mode == "save" and path:
+            print(f"teleop-{role}: Rerun recording {path} (open it with: rerun {path})", flush=True)
     return 0
 
 
