@@ -31,6 +31,8 @@ import math
 import os
 import time
 
+import numpy as np
+
 from common.bilateral import PeerSample
 from common.messages import (MasterMsg, RejectCounter, SlaveMsg, encode_master_fields, encode_slave_fields,
                              try_decode)
@@ -54,6 +56,9 @@ class NodeParams(Params):
     placement: str = param("inline", help="inline: impair what each node receives, inside the node; relay: "
                                           "a separate teleop-link process impairs (nodes then apply none)",
                            choices=("inline", "relay"))
+
+
+_AGE_RING = 1 << 20      # the last ~100 s of one-way ages at 10 kHz (8 MB)
 
 
 def _epoch() -> int:
@@ -99,7 +104,9 @@ class Node:
         self.last_peer: PeerSample | None = None
         self.blend_from = (0.0, 0.0)  # peer (position, force) the side saw when the ramp started
         self.used = (0.0, 0.0)
-        self.ages: list[float] = []   # one-way ages (s) of accepted messages, same-host clocks
+        # one-way ages (s) of accepted messages (same-host clocks): a preallocated ring, no growth in the loop
+        self._ages = np.empty(_AGE_RING)
+        self._n_ages = 0
         self.force_limit = float(min(max(getattr(side, "force_limit", 0.0), 0.0), 1e6))
         self.estop = False            # latched when a peer message carries the estop flag
         self.force_safe = False       # set by the process while it shuts down
@@ -119,8 +126,9 @@ class Node:
             if self.receiver.offer(msg):
                 self.last_arrival_tick = k
                 age = now - msg.send_time_s
-                if len(self.ages) < 2_000_000 and age >= 0.0:
-                    self.ages.append(age)
+                if age >= 0.0:
+                    self._ages[self._n_ages % _AGE_RING] = age
+                    self._n_ages += 1
                 if msg.estop:
                     self.estop = True
 
@@ -198,10 +206,10 @@ class Node:
 
     # -- reporting ---------------------------------------------------------------------------------------
     def summary(self) -> dict:
-        ages = sorted(self.ages)
+        ages = np.sort(self._ages[:min(self._n_ages, _AGE_RING)])
 
         def q(p):
-            return ages[min(len(ages) - 1, int(p * len(ages)))] if ages else None
+            return float(ages[min(len(ages) - 1, int(p * len(ages)))]) if len(ages) else None
 
         r = self.receiver.counters()
         return {

@@ -18,6 +18,7 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import math
 import signal
@@ -32,7 +33,7 @@ import numpy as np
 from common.config import ConfigError, apply_overrides, dump_toml, load_toml, merge, to_dict
 from common.params import Params
 from common.provenance import git_commit, versions
-from link.node import Node, NodeParams
+from link.node import Node
 
 #: Telemetry channels, one Rerun entity each under /<side>/ (the blueprint groups position, force, timing/link).
 CHANNELS = ("position/true", "position/measured", "position/peer", "force/peer", "force/true", "force/estimated",
@@ -155,7 +156,7 @@ def _run(role, build_side, scenario_cls, args) -> int:
         np_over["exchange_every"] = args.exchange_every
     if args.placement is not None:
         np_over["placement"] = args.placement
-    node_params = NodeParams(**{**to_dict(sc.node), **np_over}) if hasattr(sc, "node") else NodeParams(**np_over)
+    node_params = dataclasses.replace(sc.node, **np_over)
     out = Path(args.out or f"runs/{role}-{time.strftime('%Y%m%d-%H%M%S')}")
     out.mkdir(parents=True, exist_ok=True)
     mode, url, path = _rerun_mode(args.rerun, out, role)
