@@ -1,11 +1,8 @@
 """``python -m slave`` / ``teleop-slave``: the slave side as a 10 kHz process (see link/process.py)."""
 
-import os
+import sys
 
-for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
-    os.environ.setdefault(_var, "1")
-
-import sys  # noqa: E402
+import common  # noqa: F401  (first: pins BLAS to one thread before numpy loads)
 
 
 def build(sc):

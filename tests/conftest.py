@@ -1,6 +1,3 @@
-"""Test-wide setup: single-threaded BLAS (see teleop/__init__.py) before numpy is imported."""
+"""Test-wide setup: importing :mod:`common` first pins BLAS to one thread before numpy loads."""
 
-import os
-
-for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
-    os.environ.setdefault(_var, "1")
+import common  # noqa: F401
