@@ -191,7 +191,8 @@ def _import_zenoh():
     return zenoh
 
 
-def build_zenoh_config(cfg: ZenohEndpointConfig) -> tuple["zenoh.Config", list[str]]:
+def build_zenoh_config(cfg: ZenohEndpointConfig,
+                       extra: dict | None = None) -> tuple["zenoh.Config", list[str]]:
     """Build the :class:`zenoh.Config` for ``cfg``; return it with a list of warnings for the caller to print.
 
     Order: ``cfg.config_file`` (if any) is loaded, then ``mode``, multicast scouting off, gossip off, the
@@ -200,7 +201,8 @@ def build_zenoh_config(cfg: ZenohEndpointConfig) -> tuple["zenoh.Config", list[s
     it sets a list; otherwise ``[]`` (no listener). ``connect``: the flags if given, otherwise the file's.
     Warnings: a ``tcp``/``udp`` (unencrypted) listener on a non-loopback address (e.g. ``0.0.0.0``); a client
     with nothing to connect to. Raises :class:`ConfigError` for a missing or unparsable file, or an invalid
-    endpoint found in the file.
+    endpoint found in the file. ``extra`` maps config paths (``"transport/link/tls/enable_mtls"``) to JSON
+    values written last, over everything else (the secure profile uses it).
     """
     zenoh = _import_zenoh()
     if not isinstance(cfg, ZenohEndpointConfig):
@@ -270,6 +272,8 @@ def build_zenoh_config(cfg: ZenohEndpointConfig) -> tuple["zenoh.Config", list[s
         warnings.append("zenoh client mode with no connect endpoint and scouting off: it will find no router")
     if cfg.mode == "peer" and not listen and not connect:
         warnings.append("zenoh peer with neither listen nor connect endpoints: it cannot reach anyone")
+    for key, value in (extra or {}).items():
+        put(key, value)
     return zc, warnings
 
 
@@ -417,7 +421,7 @@ class ZenohTransport:
     """
 
     def __init__(self, config: ZenohEndpointConfig, pub_key: str, sub_key: str, *,
-                 capacity: int = DEFAULT_CAPACITY) -> None:
+                 capacity: int = DEFAULT_CAPACITY, extra_config: dict | None = None) -> None:
         zenoh = _import_zenoh()
         self._inbox = _Inbox(capacity)
         self._closed = False
@@ -431,7 +435,7 @@ class ZenohTransport:
                 zenoh.KeyExpr(k)
             except Exception:
                 raise ConfigError(f"ZenohTransport {what} {k!r}: not a valid zenoh key expression") from None
-        zconf, self.warnings = build_zenoh_config(config)
+        zconf, self.warnings = build_zenoh_config(config, extra_config)
         self.config = config
         self._session = zenoh.open(zconf)
         try:

@@ -12,7 +12,8 @@ Exit codes: 0 success (for runs: every claim passed), 1 a claim failed, 2 a usag
 error (printed as one line ``teleop: error: ...`` on stderr, never a traceback).
 
 Adding a command: write ``_add_<name>(subparsers)`` that creates its parser and sets ``func`` (a handler
-``(args) -> int``) with ``set_defaults``, and append it to :data:`COMMANDS`.
+``(args) -> int``) with ``set_defaults``, and append it to :data:`COMMANDS`; or give a module of its own an
+``add_command(subparsers)`` doing the same and list the module in :data:`COMMAND_MODULES`.
 """
 
 from __future__ import annotations
@@ -437,6 +438,16 @@ def _cpus() -> int:
 COMMANDS: list[Callable[[argparse._SubParsersAction], None]] = [_add_experiment, _add_scenario, _add_demo,
                                                                 _add_sweep]
 
+#: Modules that add one top-level command each with ``add_command(subparsers)`` (after COMMANDS, in order).
+#: One module per line.
+COMMAND_MODULES: list[str] = [
+]
+
+
+def _add_module_commands(sub) -> None:
+    for name in COMMAND_MODULES:
+        importlib.import_module(name).add_command(sub)
+
 
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
@@ -449,6 +460,7 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
     for add in COMMANDS:
         add(sub)
+    _add_module_commands(sub)
     return parser
 
 
