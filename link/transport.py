@@ -13,7 +13,8 @@ A node's loop is ``read -> update -> write`` at up to 10 kHz. It sees the networ
 * ``close()`` releases everything; it is idempotent. After it, ``publish`` is a no-op and ``drain`` returns ``[]``.
 * Counters: ``sent`` (frames handed to the network), ``received`` (frames that arrived, including those later
   dropped), ``dropped_overflow`` (dropped from the buffer). ``received - dropped_overflow`` frames have been or
-  will be returned by ``drain``.
+  will be returned by ``drain``. ``ZenohTransport`` in its default channel mode counts a frame as received when
+  ``drain`` takes it out of Zenoh's ring, and cannot count what that ring drops (see below).
 
 Implementations
     :class:`InMemoryTransport` -- two connected ends in one process (``InMemoryTransport.pair()``); deterministic,
@@ -21,8 +22,26 @@ Implementations
     node logic.
 
     :class:`ZenohTransport` -- one Eclipse Zenoh session with one publisher (``pub_key``) and one subscriber
-    (``sub_key``). The subscriber callback runs on a Zenoh thread and only copies the payload into a
-    lock-protected deque; the loop drains it.
+    (``sub_key``). Two receive modes (``receive=``, default ``"channel"``; the environment variable
+    ``TELEOP_ZENOH_RECEIVE`` overrides the default, for A/B measurements):
+
+    * ``"channel"``: the subscriber is Zenoh's native ``RingChannel(capacity)``; the Zenoh receive thread stores
+      each sample without running Python, and ``drain`` takes the samples out with ``try_recv`` on the loop
+      thread. When the loop falls more than ``capacity`` frames behind, the ring drops the oldest itself
+      (newest-wins, as below) but does not say how many: ``drain`` then counts ``ring_full`` (drains that found
+      the ring full) and the receiver's sequence-number gaps count the messages lost.
+    * ``"callback"``: a Python callback on the Zenoh receive thread copies the payload into a lock-protected
+      deque (exact ``dropped_overflow``). Every frame then makes a SCHED_OTHER Zenoh thread take the GIL; when
+      that thread is preempted while holding it, the SCHED_FIFO loop waits for the GIL (priority inversion).
+      Measured with both 10 kHz side processes on one 2-vCPU host (15 s runs, interleaved, machine shared,
+      load 2-7): deadline misses 28-38 % per process with callbacks against 0.4-2.9 % with the channel at the
+      demo's exchange rate (every 4th tick), 30-37 % against 1.0-3.4 % publishing every tick on an idler
+      machine (load 1.6-3); the loop's own drain cost is about 1-2 us per frame either way.
+
+    ``thread_cpus=`` (CPU numbers) pins the Zenoh runtime threads: the session is opened with the calling
+    thread restricted to those CPUs, so the threads Zenoh creates inherit the affinity, and the caller gets its
+    own back. Zenoh's runtime threads belong to the process and are created by its first session: only that
+    session's ``thread_cpus`` has an effect (:func:`common.runtime.clock.cpu_plan` says which CPUs).
 
 Zenoh configuration (:class:`ZenohEndpointConfig`, :func:`build_zenoh_config`)
     Endpoints are always explicit: multicast scouting and gossip are turned off, ``listen`` and ``connect`` list
@@ -191,6 +210,16 @@ def _import_zenoh():
     return zenoh
 
 
+def _zenoh_error_detail(exc: Exception) -> str:
+    """Zenoh's JSON5 parse error in one line: 'line L, column C: what' (it comes over several lines, with a
+    source path inside the zenoh build)."""
+    text = re.sub(r"\s+at\s+\S+\.rs:\d+\.?", "", str(exc))        # the source location inside zenoh
+    where = re.search(r"-->\s*(\d+):(\d+)", text) or re.search(r"line:\s*(\d+),\s*column:\s*(\d+)", text)
+    why = re.search(r"=\s*(.+?)\.?\s*$", text, re.S) or re.search(r'msg:\s*"(.+?)"\s*,\s*location', text, re.S)
+    detail = " ".join((why[1] if why else text).split()).replace('\\"', '"')
+    return (f"line {where[1]}, column {where[2]}: " if where else "") + detail
+
+
 def build_zenoh_config(cfg: ZenohEndpointConfig,
                        extra: dict | None = None) -> tuple["zenoh.Config", list[str]]:
     """Build the :class:`zenoh.Config` for ``cfg``; return it with a list of warnings for the caller to print.
@@ -215,7 +244,7 @@ def build_zenoh_config(cfg: ZenohEndpointConfig,
         try:
             zc = zenoh.Config.from_file(path)
         except Exception as exc:  # zenoh.ZError; the message says where the JSON5 is wrong
-            raise ConfigError(f"zenoh config file {path!r}: cannot be loaded: {exc}") from None
+            raise ConfigError(f"zenoh config file {path!r}: cannot be loaded: {_zenoh_error_detail(exc)}") from None
     else:
         zc = zenoh.Config()
 
@@ -394,6 +423,44 @@ class InMemoryTransport:
 
 
 # ------------------------------------------------------------------------------------------------ zenoh
+#: How a ZenohTransport receives: "channel" (Zenoh's native ring, polled by drain on the loop thread; default)
+#: or "callback" (a Python callback on Zenoh's receive thread appends to the inbox). See ZenohTransport.
+RECEIVE_MODES = ("channel", "callback")
+DEFAULT_RECEIVE = "channel"
+#: Environment variable that overrides the default receive mode (for A/B measurements: bench/realtime.py).
+RECEIVE_ENV = "TELEOP_ZENOH_RECEIVE"
+
+
+def _cpu_set(cpus) -> tuple[frozenset[int] | None, list[str]]:
+    """Validate ``thread_cpus``: None, or CPU numbers this process may run on; returns (set or None, warnings)."""
+    if cpus is None:
+        return None, []
+    try:
+        want = frozenset(int(c) for c in cpus)
+    except (TypeError, ValueError):
+        raise ConfigError(f"ZenohTransport thread_cpus: expected CPU numbers, got {cpus!r}") from None
+    if not hasattr(os, "sched_getaffinity"):
+        return None, ["zenoh threads: CPU affinity not available on this platform; not pinned"]
+    allowed = os.sched_getaffinity(0)
+    use = want & allowed
+    if not use:
+        return None, [f"zenoh threads: CPUs {sorted(want)} not among this process's {sorted(allowed)}; not pinned"]
+    return frozenset(use), []
+
+
+def _open_on(zenoh, zconf, cpus):
+    """``zenoh.open`` with the calling thread restricted to ``cpus`` meanwhile: the Zenoh runtime threads it
+    creates inherit that affinity; the calling thread gets its own back afterwards."""
+    if cpus is None:
+        return zenoh.open(zconf)
+    before = os.sched_getaffinity(0)
+    os.sched_setaffinity(0, cpus)
+    try:
+        return zenoh.open(zconf)
+    finally:
+        os.sched_setaffinity(0, before)
+
+
 _OPEN: "weakref.WeakSet[ZenohTransport]" = weakref.WeakSet()
 
 
@@ -409,9 +476,11 @@ class ZenohTransport:
     """A :class:`Transport` over one Eclipse Zenoh session: publish on ``pub_key``, receive on ``sub_key``.
 
     The publisher uses congestion control ``DROP`` (``put`` never waits for the network), priority
-    ``REAL_TIME`` and ``express=True`` (each frame is sent at once instead of waiting to be batched). The
-    subscriber's callback runs directly on the Zenoh receive thread (``indirect=False``: no extra Python
-    thread hop) and only copies the payload and appends it to the bounded inbox.
+    ``REAL_TIME`` and ``express=True`` (each frame is sent at once instead of waiting to be batched).
+    ``receive="channel"`` (default): Zenoh's native ring of ``capacity`` samples, emptied by :meth:`drain`
+    (no Python runs on Zenoh's threads); ``receive="callback"``: a callback directly on the Zenoh receive thread
+    (``indirect=False``: no extra Python thread hop) copies the payload into the bounded inbox. See the module
+    docstring for the trade-off and the measurements, and for ``thread_cpus``.
 
     ``publish`` counts a Zenoh error in ``publish_errors`` (keeping ``last_error``) instead of raising, so a
     transient network fault cannot stop a 10 kHz loop; the peer's staleness watchdog sees the silence.
@@ -421,9 +490,18 @@ class ZenohTransport:
     """
 
     def __init__(self, config: ZenohEndpointConfig, pub_key: str, sub_key: str, *,
-                 capacity: int = DEFAULT_CAPACITY, extra_config: dict | None = None) -> None:
+                 capacity: int = DEFAULT_CAPACITY, extra_config: dict | None = None,
+                 receive: str | None = None, thread_cpus=None) -> None:
         zenoh = _import_zenoh()
+        receive = os.environ.get(RECEIVE_ENV, DEFAULT_RECEIVE) if receive is None else receive
+        if receive not in RECEIVE_MODES:
+            raise ConfigError(f"ZenohTransport receive={receive!r} (or ${RECEIVE_ENV}): expected one of "
+                              f"{', '.join(RECEIVE_MODES)}")
+        self.receive = receive
         self._inbox = _Inbox(capacity)
+        self._cap = capacity
+        self._ring = None
+        self.ring_full = 0
         self._closed = False
         self._close_lock = threading.Lock()
         self.sent = 0
@@ -437,7 +515,10 @@ class ZenohTransport:
                 raise ConfigError(f"ZenohTransport {what} {k!r}: not a valid zenoh key expression") from None
         zconf, self.warnings = build_zenoh_config(config, extra_config)
         self.config = config
-        self._session = zenoh.open(zconf)
+        cpus, w = _cpu_set(thread_cpus)
+        self.warnings = self.warnings + w
+        self.thread_cpus = cpus
+        self._session = _open_on(zenoh, zconf, cpus)
         try:
             self._pub = self._session.declare_publisher(
                 pub_key,
@@ -445,16 +526,22 @@ class ZenohTransport:
                 priority=zenoh.Priority.REAL_TIME,
                 express=True,
             )
-            push = self._inbox.push
+            if receive == "channel":
+                # Zenoh's native ring: the Zenoh receive thread stores the sample without touching Python (no
+                # GIL); drain() takes the samples out on the loop thread
+                self._sub = self._session.declare_subscriber(sub_key, zenoh.handlers.RingChannel(capacity))
+                self._ring = self._sub.handler.try_recv
+            else:
+                push = self._inbox.push
 
-            def on_sample(sample) -> None:  # runs on a Zenoh thread: copy and append, nothing else
-                push(sample.payload.to_bytes())
+                def on_sample(sample) -> None:  # runs on a Zenoh thread: copy and append, nothing else
+                    push(sample.payload.to_bytes())
 
-            try:
-                handler = zenoh.handlers.Callback(on_sample, indirect=False)
-            except TypeError:  # a binding without the (unstable) indirect flag
-                handler = on_sample
-            self._sub = self._session.declare_subscriber(sub_key, handler)
+                try:
+                    handler = zenoh.handlers.Callback(on_sample, indirect=False)
+                except TypeError:  # a binding without the (unstable) indirect flag
+                    handler = on_sample
+                self._sub = self._session.declare_subscriber(sub_key, handler)
             _OPEN.add(self)
         except BaseException:
             self._closed = True
@@ -472,6 +559,10 @@ class ZenohTransport:
 
     @property
     def pending(self) -> int:
+        """Frames waiting for the next :meth:`drain` (channel mode: moves them out of Zenoh's ring first, so
+        call it from the thread that drains)."""
+        if not self._closed:
+            self._pull()
         return self._inbox.pending()
 
     @property
@@ -498,7 +589,49 @@ class ZenohTransport:
     def drain(self) -> list[bytes]:
         if self._closed:
             return []
-        return self._inbox.drain()
+        ring = self._ring
+        inbox = self._inbox
+        if ring is None or inbox.pending():
+            self._pull()
+            return inbox.drain()
+        # the common case, inlined: nothing stashed by `pending`, take the ring's samples straight into a list
+        s = ring()
+        if s is None:
+            return []
+        out = [s.payload.to_bytes()]
+        limit = self._cap
+        while len(out) < limit:
+            s = ring()
+            if s is None:
+                break
+            out.append(s.payload.to_bytes())
+        else:
+            self.ring_full += 1
+        inbox.received += len(out)
+        return out
+
+    def _pull(self) -> None:
+        """Channel mode: move every sample waiting in Zenoh's ring into the inbox (loop thread only)."""
+        ring = self._ring
+        if ring is None:
+            return
+        push = self._inbox.push
+        n = 0
+        s = ring()
+        while s is not None:
+            push(s.payload.to_bytes())
+            n += 1
+            if n == self._cap:
+                self.ring_full += 1
+                break
+            s = ring()
+
+    def counters(self) -> dict:
+        """The counters as one dict (for a summary): receive mode, sent, received, dropped_overflow, ring_full,
+        publish_errors, last_error."""
+        return {"receive": self.receive, "sent": self.sent, "received": self.received,
+                "dropped_overflow": self.dropped_overflow, "ring_full": self.ring_full,
+                "publish_errors": self.publish_errors, "last_error": self.last_error}
 
     # connection state -------------------------------------------------------------------------------------
     def peers(self) -> list[str]:

@@ -40,6 +40,19 @@ each other (a busy Zenoh thread would delay the loop's wake-up); to put them jus
 ``realtime_setup(priority=P - 1)`` before ``zenoh.open()`` and ``os.sched_setscheduler(0, os.SCHED_FIFO,
 os.sched_param(P))`` after it. The same holds for Rerun's threads (created with the ``RecordingStream``, i.e. by
 ``RerunSink``). Then ``gc_freeze_after_setup()`` once setup is done.
+
+CPU pinning: ``realtime_setup(cpu=N)`` pins the calling (loop) thread; :func:`cpu_plan` gives each side process
+its loop CPU and the CPUs for its Zenoh threads (``ZenohTransport(thread_cpus=...)``, set before the session
+opens): on 2 CPUs the master loop on CPU 0, the slave loop on CPU 1, each process's Zenoh threads on the other
+loop's CPU. Measured with a minimal two-process 10 kHz exchange (``every 4th tick``, 30 us of work per tick, 5 s,
+2 vCPUs, interleaved runs): misses 0.15-0.17 % pinned this way against 0.2-0.4 % unpinned and 0.5 % with the
+Zenoh threads on their own loop's CPU; with the side processes 0.4-1.2 % pinned against 0.7-1.9 % unpinned
+(noisy: a shared machine).
+
+What a miss is (``stats()``): a deadline whose iteration started more than ``miss_threshold`` periods (0.5:
+50 us at 10 kHz) after it, or that no iteration served at all (skipped after an overrun or an oversleep). It
+counts lateness at the *start* of an iteration; a body that runs long shows up as the skipped deadlines after
+it. Lateness below the threshold is not a miss but is reported (p50/p99/max).
 """
 
 from __future__ import annotations
@@ -52,13 +65,16 @@ import resource
 import struct
 import sys
 import time
+from typing import NamedTuple
 
 import numpy as np
 
 __all__ = [
+    "CpuPlan",
     "LockstepClock",
     "RealtimeClock",
     "bare_loop_misses",
+    "cpu_plan",
     "gc_collect_young",
     "gc_freeze_after_setup",
     "realtime_setup",
@@ -373,6 +389,7 @@ def realtime_setup(
     dma_latency: bool = True,
     dma_latency_path: str = DMA_LATENCY_PATH,
     switch_interval_s: float | None = None,
+    cpu: int | None = None,
 ) -> list[str]:
     """Best-effort real-time setup for the calling thread and process; returns warnings, never raises.
 
@@ -387,6 +404,7 @@ def realtime_setup(
     4. Timer slack of the calling thread set to ``timer_slack_ns`` (see ``set_timer_slack``; skip with None).
     5. ``sys.setswitchinterval(switch_interval_s)`` if given: how long the loop thread may wait for the GIL held
        by another Python thread (Zenoh callbacks, a telemetry thread) before forcing a switch (default 5 ms).
+    6. Pins the calling thread to ``cpu`` if given (``os.sched_setaffinity(0, {cpu})``; see :func:`cpu_plan`).
     """
     global _DMA_FD
     warnings: list[str] = []
@@ -428,6 +446,16 @@ def realtime_setup(
         if w:
             warnings.append(w)
 
+    if cpu is not None:
+        try:
+            allowed = os.sched_getaffinity(0)
+            if int(cpu) in allowed:
+                os.sched_setaffinity(0, {int(cpu)})   # pid 0: the calling thread only (Linux)
+            else:
+                warnings.append(f"CPU pinning: CPU {cpu} not among this thread's CPUs {sorted(allowed)}; not pinned")
+        except (AttributeError, OSError, ValueError, TypeError) as exc:
+            warnings.append(f"CPU pinning to {cpu!r}: {exc}")
+
     if switch_interval_s is not None:
         try:
             sys.setswitchinterval(switch_interval_s)
@@ -435,6 +463,36 @@ def realtime_setup(
             warnings.append(f"setswitchinterval({switch_interval_s!r}): {exc}")
 
     return warnings
+
+
+class CpuPlan(NamedTuple):
+    """Where one side's threads run: ``loop`` (the SCHED_FIFO loop thread) and ``zenoh`` (Zenoh's runtime
+    threads, via ``ZenohTransport(thread_cpus=...)``); None leaves the scheduler free."""
+
+    loop: int | None
+    zenoh: tuple[int, ...] | None
+
+
+def cpu_plan(role: str, cpus=None) -> CpuPlan:
+    """CPU pinning for the two side processes on one host (``role`` "master" or "slave").
+
+    With two or more usable CPUs (``cpus``, default this process's affinity, sorted), the master's loop runs
+    on the first and the slave's on the second; each process's Zenoh threads run on the CPUs *other* than its
+    own loop's (on 2 CPUs: the peer loop's CPU, which is idle while this loop computes, since the loops are
+    phase-offset). The loop thread is then never preempted by its own process's Zenoh work, and a SCHED_FIFO
+    loop cannot migrate onto the other loop's CPU. With fewer than two CPUs: no pinning. Measured on 2 vCPUs
+    (both sides exchanging every 4th tick, machine shared, ranges over interleaved runs): see README,
+    "Performance".
+    """
+    if role not in ("master", "slave"):
+        raise ValueError(f"cpu_plan: role must be master or slave, got {role!r}")
+    if cpus is None:
+        cpus = os.sched_getaffinity(0) if hasattr(os, "sched_getaffinity") else ()
+    cpus = sorted(int(c) for c in cpus)
+    if len(cpus) < 2:
+        return CpuPlan(None, None)
+    loop = cpus[0] if role == "master" else cpus[1]
+    return CpuPlan(loop, tuple(c for c in cpus if c != loop))
 
 
 def realtime_teardown() -> list[str]:
@@ -491,7 +549,8 @@ def bare_loop_misses(
     """Benchmark: a loop that does nothing but ``RealtimeClock.wait()`` for ``duration_s``; returns its stats.
 
     With ``realtime=True`` it runs ``realtime_setup(priority)`` first and ``realtime_teardown()`` after (the
-    warnings are in the result); ``timer_slack_ns`` alone (without ``realtime``) sets just the timer slack; the result's ``policy`` says which scheduler the loop thread actually had.
+    warnings are in the result); ``timer_slack_ns`` alone (without ``realtime``) sets just the timer slack; the
+    result's ``policy`` says which scheduler the loop thread actually had.
     """
     warnings = realtime_setup(priority=priority) if realtime else []
     if timer_slack_ns is not None and not realtime:

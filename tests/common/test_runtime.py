@@ -189,6 +189,39 @@ def test_realtime_setup_holds_the_latency_request_open(monkeypatch, tmp_path):
         os.fstat(fd)
 
 
+def test_cpu_plan_puts_the_loops_apart_and_zenoh_off_its_own_loop():
+    from common.runtime.clock import cpu_plan
+    m, s = cpu_plan("master", [1, 0]), cpu_plan("slave", [0, 1])
+    assert (m.loop, m.zenoh, s.loop, s.zenoh) == (0, (1,), 1, (0,))     # 2 CPUs: Zenoh on the peer loop's CPU
+    s4 = cpu_plan("slave", [0, 1, 2, 3])
+    assert s4.loop == 1 and s4.zenoh == (0, 2, 3)
+    assert cpu_plan("master", [3]) == (None, None)                   # one CPU: no pinning
+    with pytest.raises(ValueError, match="role"):
+        cpu_plan("relay")
+
+
+@pytest.mark.skipif(not hasattr(os, "sched_setaffinity"), reason="no CPU affinity on this platform")
+def test_realtime_setup_pins_only_the_calling_thread(monkeypatch):
+    import threading
+
+    monkeypatch.setattr(os, "sched_setscheduler", lambda *a: None)  # keep SCHED_OTHER
+    allowed = os.sched_getaffinity(0)
+    cpu = max(allowed)
+    seen = {}
+
+    def body():
+        seen["warnings"] = realtime_setup(lock_memory=False, dma_latency=False, timer_slack_ns=None, cpu=cpu)
+        seen["mine"] = os.sched_getaffinity(0)
+        seen["bad"] = realtime_setup(lock_memory=False, dma_latency=False, timer_slack_ns=None, cpu=10_000)
+
+    t = threading.Thread(target=body)
+    t.start()
+    t.join()
+    assert seen["warnings"] == [] and seen["mine"] == {cpu}
+    assert any("CPU 10000" in w and "not pinned" in w for w in seen["bad"])
+    assert os.sched_getaffinity(0) == allowed                       # the test's own thread is untouched
+
+
 def test_timer_slack_is_set_and_restored():
     import ctypes
 

@@ -46,17 +46,20 @@ def wait_until(pred, timeout_s: float = 5.0, poll_s: float = 0.002) -> bool:
     return True
 
 
-@pytest.fixture
-def zpair():
-    """Two Zenoh transports in this process: ``a`` listens on a free loopback port, ``b`` connects to it."""
+@pytest.fixture(params=["channel", "callback"])
+def zpair(request):
+    """Two Zenoh transports in this process: ``a`` listens on a free loopback port, ``b`` connects to it; once
+    per receive mode (Zenoh's native ring polled by drain, and the Python callback)."""
     made = []
 
     def make(capacity_a: int = 1024, capacity_b: int = 1024):
         ep = f"tcp/127.0.0.1:{free_port()}"
         k = keys("test")
-        a = ZenohTransport(ZenohEndpointConfig(listen=(ep,)), k.master, k.slave, capacity=capacity_a)
+        a = ZenohTransport(ZenohEndpointConfig(listen=(ep,)), k.master, k.slave, capacity=capacity_a,
+                           receive=request.param)
         made.append(a)
-        b = ZenohTransport(ZenohEndpointConfig(connect=(ep,)), k.slave, k.master, capacity=capacity_b)
+        b = ZenohTransport(ZenohEndpointConfig(connect=(ep,)), k.slave, k.master, capacity=capacity_b,
+                           receive=request.param)
         made.append(b)
         assert a.wait_matched(5.0) and b.wait_matched(5.0)
         return a, b
@@ -327,16 +330,76 @@ def test_zenoh_overflow_drops_oldest_and_counts(zpair):
     for i in range(n):                 # at the product's rate; b does not drain meanwhile
         a.publish(b"%04d" % i)
         time.sleep(1e-4)
-    wait_until(lambda: b.received >= n, 1.0)
+    if b.receive == "callback":
+        wait_until(lambda: b.received >= n, 1.0)
+    else:
+        time.sleep(0.3)                # the ring cannot be looked at without taking from it
     frames = b.drain()
     # what zenoh delivered: DROP congestion control sheds frames when the machine is busy (seen: 92 % while two
     # SCHED_FIFO 10 kHz processes ran beside the suite); delivery rates belong to `make bench`, and this test
     # is about the overflow rule below, which needs well over 16 frames to arrive
-    assert b.received >= 0.5 * n
-    assert len(frames) == 16 and b.dropped_overflow == b.received - 16
+    assert len(frames) == 16
     seqs = [int(f) for f in frames]
-    assert seqs == sorted(seqs) and seqs[0] >= n - 16 - (n - b.received)   # the newest 16 survived
+    assert seqs == sorted(seqs)
+    if b.receive == "callback":        # the inbox counts every frame it drops
+        assert b.received >= 0.5 * n
+        assert b.dropped_overflow == b.received - 16 and b.ring_full == 0
+        assert seqs[0] >= n - 16 - (n - b.received)   # the newest 16 survived
+    else:                              # Zenoh's ring drops the oldest uncounted; a full ring is flagged
+        assert (b.received, b.dropped_overflow, b.ring_full) == (16, 0, 1)
+        assert seqs[-1] >= n // 2      # newest kept: the survivors are from the end of the burst
     assert b.drain() == []
+    c = b.counters()
+    assert c["receive"] == b.receive and c["received"] == b.received and c["ring_full"] == b.ring_full
+
+
+def test_zenoh_receive_mode_and_thread_cpus_are_checked():
+    with pytest.raises(ConfigError, match="receive='poll'.*channel, callback"):
+        ZenohTransport(ZenohEndpointConfig(), "teleop/x/a", "teleop/x/b", receive="poll")
+    with pytest.raises(ConfigError, match="thread_cpus"):
+        ZenohTransport(ZenohEndpointConfig(), "teleop/x/a", "teleop/x/b", thread_cpus=["zero"])
+
+
+_PIN_CHILD = textwrap.dedent("""
+    import json, os, socket, sys, time
+    from link.transport import ZenohEndpointConfig, ZenohTransport
+    cpu = int(sys.argv[1])
+    allowed = sorted(os.sched_getaffinity(0))
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0)); port = s.getsockname()[1]
+    a = ZenohTransport(ZenohEndpointConfig(listen=(f"tcp/127.0.0.1:{port}",)), "teleop/x/a", "teleop/x/b",
+                       thread_cpus=[cpu, 10000])
+    b = ZenohTransport(ZenohEndpointConfig(connect=(f"tcp/127.0.0.1:{port}",)), "teleop/x/b", "teleop/x/a")
+    a.wait_matched(5.0); a.publish(b"x"); time.sleep(0.2)
+    me = os.getpid()
+    aff = {t: sorted(os.sched_getaffinity(int(t))) for t in os.listdir("/proc/self/task") if int(t) != me}
+    print(json.dumps({"caller": sorted(os.sched_getaffinity(0)), "allowed": allowed, "threads": aff,
+                      "pinned": sorted(a.thread_cpus)}))
+    a.close(); b.close()
+""")
+
+
+@pytest.mark.skipif(not hasattr(os, "sched_getaffinity"), reason="no CPU affinity on this platform")
+def test_zenoh_threads_inherit_thread_cpus_and_the_caller_keeps_its_own():
+    # a fresh process: Zenoh's runtime threads are per process, created by the first session
+    cpu = sorted(os.sched_getaffinity(0))[-1]
+    r = subprocess.run([sys.executable, "-c", _PIN_CHILD, str(cpu)], capture_output=True, text=True, timeout=60,
+                       cwd=ROOT, env={**os.environ, "PYTHONPATH": ROOT})
+    assert r.returncode == 0, r.stderr
+    out = json.loads(r.stdout.strip().splitlines()[-1])
+    assert out["caller"] == out["allowed"]                 # the caller got its own affinity back
+    assert out["pinned"] == [cpu]                          # a CPU that does not exist is ignored
+    assert len(out["threads"]) >= 2                        # zenoh's runtime threads, incl. those made later
+    assert all(v == [cpu] for v in out["threads"].values()), out["threads"]
+
+
+def test_zenoh_thread_cpus_outside_the_process_warn_and_do_not_pin():
+    t = ZenohTransport(ZenohEndpointConfig(listen=(f"tcp/127.0.0.1:{free_port()}",)), "teleop/x/a", "teleop/x/b",
+                       thread_cpus=[10_000])
+    try:
+        assert t.thread_cpus is None and any("not pinned" in w for w in t.warnings)
+    finally:
+        t.close()
 
 
 def test_zenoh_close_is_idempotent_and_leaves_no_python_threads(zpair):
