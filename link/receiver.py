@@ -1,16 +1,26 @@
-"""Receiving end of a link direction: newest-wins sample-and-hold with staleness, duplicate, gap, age and
-session (epoch) tracking.
+"""Receiving end of a link direction: newest-wins sample-and-hold with staleness, duplicate, gap, age,
+sender and session (epoch) tracking.
 
 Message interface
     A message is any object with integer **attributes** ``seq`` (sequence number, incremented by one per
     message by the sender), ``sent_tick`` (tick at which it was sent) and, optionally, ``epoch`` (an integer
     identifying the sender's session, new each time the sending process starts; treated as ``0`` when the
-    attribute is absent). Mappings are not looked into: a ``dict`` has no such attributes and is rejected.
+    attribute is absent) and, optionally, ``sender`` (an exact ``str``, the sender id; ``None`` when absent).
+    Mappings are not looked into: a ``dict`` has no such attributes and is rejected.
     Integers are Python ``int`` or anything implementing ``__index__`` (e.g. numpy integers); ``bool``,
-    floats, strings and ``None`` are not integers here. Any other object, or one whose attribute access
-    raises, is rejected and counted as ``invalid``; the receiver never raises on a message.
+    floats, strings and ``None`` are not integers here. Any other object (a sender that is neither a ``str``
+    nor ``None`` included), or one whose attribute access raises, is rejected and counted as ``invalid``; the
+    receiver never raises on a message.
 
-Acceptance rule, for a valid message with epoch ``e`` and sequence number ``s``:
+Sender rule, checked first: a receiver listens to **one** peer. With ``ReceiverParams.sender`` set, only
+messages from that sender id are considered; otherwise the sender of the first message accepted (after
+construction or :meth:`Receiver.reset`) is kept for the receiver's life, across the peer's restarts (a
+restarted peer has a new epoch but the same sender id). A message from any other sender is rejected and
+counted as ``wrong_sender``; it never starts a session, retires an epoch or moves the sequence. This keeps a
+second, misconfigured sender on the same key from taking over; it is not authentication (a forger can claim
+any id: only the signature that :func:`common.messages.decode` checks with a key rules that out).
+
+Acceptance rule, for a valid message from the right sender with epoch ``e`` and sequence number ``s``:
 
 1. No session yet (nothing accepted since construction or :meth:`Receiver.reset`): accept; ``e`` becomes the
    current epoch.
@@ -22,7 +32,10 @@ Acceptance rule, for a valid message with epoch ``e`` and sequence number ``s``:
    ``retired_epochs_kept = 0`` every message with a different epoch starts a new session. With
    ``epoch_rule = "increases"`` (for senders whose epochs grow, e.g. taken from a clock at start-up) an
    epoch lower than the current one is also rejected as ``stale_epoch``, which makes ``(epoch, seq)``
-   strictly increasing over accepted messages (replay protection).
+   strictly increasing over accepted messages (replay protection). Under ``"differs"`` a replayed frame of
+   an earlier run of the peer (an epoch this receiver never saw) starts a new session and retires the live
+   epoch, which locks the live peer out: senders with clock-based epochs are best received with
+   ``"increases"``.
 3. Same epoch, ``s`` greater than the newest accepted ``n``: accept; the ``s - n - 1`` skipped sequence
    numbers are added to ``gaps``.
 4. Same epoch, ``s <= n``: drop. If ``s`` was already received (tracked for the last ``seq_window``
@@ -44,7 +57,7 @@ import operator
 from collections import deque
 from typing import Any, Iterable
 
-from common.params import Params, param
+from common.params import ConfigError, Params, param
 
 __all__ = ["Receiver", "ReceiverParams"]
 
@@ -60,6 +73,14 @@ class ReceiverParams(Params):
                                      help="previous epochs of the peer whose late messages are rejected")
     epoch_rule: str = param("differs", choices=("differs", "increases"),
                             help="which epoch starts a new session: any other one, or only a greater one")
+    sender: str = param("", help="the only sender id accepted (1..64 visible ASCII characters); empty: the "
+                                 "sender of the first message accepted is kept")
+
+    def check(self) -> None:
+        s = self.sender
+        if s and not (len(s) <= 64 and s.isascii() and s.isprintable() and " " not in s):
+            raise ConfigError(f"ReceiverParams.sender: must be empty or 1..64 visible ASCII characters "
+                              f"without spaces, got {s!r}")
 
 
 _NOT_INT = object()
@@ -80,13 +101,16 @@ def _as_int(v: Any) -> Any:
 class Receiver:
     """Newest-wins receiver for one link direction (see the module docstring for the rules).
 
-    Counters (messages unless noted): ``accepted``, ``stale``, ``duplicate``, ``invalid``, ``stale_epoch``
-    (late messages of a retired epoch), ``epoch_changes`` (sessions started after the first), and ``gaps``
-    (sequence numbers not received).
+    Counters (messages unless noted): ``accepted``, ``stale``, ``duplicate``, ``invalid``, ``wrong_sender``,
+    ``stale_epoch`` (late messages of a retired epoch), ``epoch_changes`` (sessions started after the first),
+    and ``gaps`` (sequence numbers not received). Every offered message lands in exactly one of ``accepted``,
+    ``stale``, ``duplicate``, ``invalid``, ``wrong_sender`` and ``stale_epoch``. :attr:`peer` is the sender
+    id kept (``None`` before the first message unless ``ReceiverParams.sender`` is set).
     """
 
-    __slots__ = ("params", "_increasing", "_window_mask", "_seen", "_floor", "latest", "epoch", "newest_seq", "latest_sent_tick",
-                 "_retired", "accepted", "stale", "duplicate", "invalid", "stale_epoch", "epoch_changes", "gaps")
+    __slots__ = ("params", "_increasing", "_window_mask", "_seen", "_floor", "latest", "epoch", "newest_seq",
+                 "latest_sent_tick", "peer", "_retired", "accepted", "stale", "duplicate", "invalid",
+                 "wrong_sender", "stale_epoch", "epoch_changes", "gaps")
 
     def __init__(self, params: ReceiverParams | None = None) -> None:
         self.params = ReceiverParams() if params is None else params
@@ -102,10 +126,11 @@ class Receiver:
         self.epoch: int | None = None
         self.newest_seq: int | None = None
         self.latest_sent_tick: int | None = None
+        self.peer: str | None = self.params.sender or None
         self._seen = 0  # bit i set: sequence number newest_seq - i received
         self._floor = 0  # first sequence number of the current session (nothing below it is a gap)
         self._retired: deque[int] = deque(maxlen=self.params.retired_epochs_kept)
-        self.accepted = self.stale = self.duplicate = self.invalid = 0
+        self.accepted = self.stale = self.duplicate = self.invalid = self.wrong_sender = 0
         self.stale_epoch = self.epoch_changes = self.gaps = 0
 
     # ---- input -------------------------------------------------------------------------------------------
@@ -116,14 +141,20 @@ class Receiver:
             seq = _as_int(msg.seq)
             sent = _as_int(msg.sent_tick)
             epoch = _as_int(getattr(msg, "epoch", 0))
+            sender = getattr(msg, "sender", None)
         except Exception:
             self.invalid += 1
             return False
-        if seq is _NOT_INT or sent is _NOT_INT or epoch is _NOT_INT:
+        if (seq is _NOT_INT or sent is _NOT_INT or epoch is _NOT_INT
+                or (sender is not None and type(sender) is not str)):
             self.invalid += 1
             return False
         newest = self.newest_seq
+        if sender != self.peer and (newest is not None or self.params.sender):
+            self.wrong_sender += 1
+            return False
         if newest is None:
+            self.peer = sender
             self.epoch = epoch
             self._floor = seq
             return self._take(msg, seq, sent, 1)
@@ -195,5 +226,5 @@ class Receiver:
     def counters(self) -> dict[str, int]:
         """The counters as a dict."""
         return {"accepted": self.accepted, "stale": self.stale, "duplicate": self.duplicate,
-                "invalid": self.invalid, "stale_epoch": self.stale_epoch, "epoch_changes": self.epoch_changes,
-                "gaps": self.gaps}
+                "invalid": self.invalid, "wrong_sender": self.wrong_sender, "stale_epoch": self.stale_epoch,
+                "epoch_changes": self.epoch_changes, "gaps": self.gaps}

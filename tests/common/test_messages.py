@@ -371,6 +371,35 @@ def test_fuzz_one_bad_field(msg, key, data):
     assert problem is None, problem
 
 
+@FUZZ
+@given(msg=any_msgs, data=st.data())
+def test_fuzz_any_number_in_any_numeric_field(msg, data):
+    """Any int (up to +-2**64, msgpack's range) or any float (NaN, inf, subnormal, huge) in one numeric field:
+    accepted exactly when the specification's bounds hold (oracle: F.REF_BOUNDS), and then unchanged."""
+    layout = F.REF_LAYOUT[type(msg)]
+    numeric = [i for i, (_, kind) in enumerate(layout) if kind in ("int", "float")]
+    i = data.draw(st.sampled_from(numeric), label="field")
+    name, kind = layout[i]
+    lo, hi = F.REF_BOUNDS[name]
+    value = data.draw(st.one_of(st.integers(-(2**63), 2**64 - 1), st.floats(width=64),
+                                st.sampled_from([lo, hi, lo - 1, hi + 1])), label="value")
+    arr = F.raw_fields(msg)
+    arr[1 + i] = value
+    got, reason = try_decode(F.pack(arr), type(msg))
+    if kind == "int":
+        ok = type(value) is int and lo <= value <= hi
+    else:
+        ok = (type(value) is int or math.isfinite(value)) and lo <= value <= hi
+    if ok:
+        assert reason is None, (name, value, reason)
+        assert getattr(got, name) == value and F.reference_valid(got)
+    else:
+        assert got is None, (name, value, got)
+        assert reason in ({"field_type"} if kind == "int" and type(value) is float
+                          else {"non_finite"} if type(value) is float and not math.isfinite(value)
+                          else {"out_of_range"}), (name, value, reason)
+
+
 @SOME
 @given(msg=any_msgs, key=st.sampled_from([None, KEY_A]))
 def test_every_prefix_is_rejected(msg, key):
