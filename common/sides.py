@@ -19,7 +19,7 @@ import dataclasses
 
 from common.environment import HandParams, WallParams, constant
 from common.observers import ObserverParams
-from common.params import Params, param
+from common.params import ConfigError, Params, param
 from common.plants import DCMotorParams, PEAParams, pea_mechanics
 from common.sensors import EncoderParams, NoisySensorParams
 from common.smc import SMFCParams, SMHCParams, SMMRCParams, SMPCParams, SMPEEParams, SlopeParams
@@ -70,7 +70,9 @@ def pea_hybrid(wall_stiffness: float = PEA_WALL_STIFFNESS, margin_mode: str = "l
 @dataclasses.dataclass(frozen=True)
 class SlaveParams(Params):
     """Everything on the slave's side. The ``wall`` and ``force_limit`` are in the slave's units: rad and
-    N·m/rad, N·m for the RE-40; m and N/m, N for the PEA (see :func:`pea_slave` for PEA defaults)."""
+    N·m/rad, N·m for the RE-40; m and N/m, N for the PEA (see :func:`pea_slave` for PEA defaults). The
+    workspace and velocity limits (enforced by ``slave.side.limit_reference``) carry their device and unit
+    in their names; setting the other device's is an error."""
 
     plant_kind: str = param("re40", help="the slave device: re40 (A.3) | pea (A.4, scaled experiments)",
                             choices=PLANT_KINDS)
@@ -97,6 +99,46 @@ class SlaveParams(Params):
     pea_task_damping_estimate: float = param(5.0, unit="N·s/m",
                                              help="b_hat of the PEA's environment in B_t's force row (c)",
                                              min=0.0, min_exclusive=True)
+    # -- the slave's own limits on what it is told to track (enforced on the slave, whatever the master
+    #    sends; unset = no limit). One set per device, in its units. --
+    workspace_min_rad: float | None = param(None, unit="rad", help="re40: lowest position reference the "
+                                            "slave tracks (the reference alpha x_m is clamped into the workspace)")
+    workspace_max_rad: float | None = param(None, unit="rad", help="re40: highest position reference the slave "
+                                            "tracks")
+    velocity_limit_rad_s: float | None = param(None, unit="rad/s", help="re40: fastest the tracked position "
+                                               "reference may move away from the slave", min=0.0,
+                                               min_exclusive=True)
+    pea_workspace_min_m: float | None = param(None, unit="m", help="pea: lowest position reference the slave "
+                                              "tracks")
+    pea_workspace_max_m: float | None = param(None, unit="m", help="pea: highest position reference the slave "
+                                              "tracks")
+    pea_velocity_limit_m_s: float | None = param(None, unit="m/s", help="pea: fastest the tracked position "
+                                                 "reference may move away from the slave", min=0.0,
+                                                 min_exclusive=True)
+
+    def check(self) -> None:
+        other = (("pea_workspace_min_m", "pea_workspace_max_m", "pea_velocity_limit_m_s") if self.plant_kind == "re40"
+                 else ("workspace_min_rad", "workspace_max_rad", "velocity_limit_rad_s"))
+        for name in other:
+            if getattr(self, name) is not None:
+                raise ConfigError(f"SlaveParams.{name}: a limit of the other device (plant_kind is "
+                                  f"{self.plant_kind!r}); set its {self.plant_kind} counterpart instead, or "
+                                  f"set plant_kind first (--set overrides apply in order)")
+        for lo_name, hi_name in (("workspace_min_rad", "workspace_max_rad"),
+                                 ("pea_workspace_min_m", "pea_workspace_max_m")):
+            lo, hi = getattr(self, lo_name), getattr(self, hi_name)
+            if lo is not None and hi is not None and not lo < hi:
+                raise ConfigError(f"SlaveParams.{lo_name} ({lo}) must be below SlaveParams.{hi_name} ({hi})")
+
+    def reference_limits(self) -> tuple[float, float, float]:
+        """``(workspace_min, workspace_max, velocity_limit)`` of this device in its units (rad, rad/s for the
+        RE-40; m, m/s for the PEA); an unset limit is infinite."""
+        inf = float("inf")
+        if self.plant_kind == "pea":
+            lo, hi, v = self.pea_workspace_min_m, self.pea_workspace_max_m, self.pea_velocity_limit_m_s
+        else:
+            lo, hi, v = self.workspace_min_rad, self.workspace_max_rad, self.velocity_limit_rad_s
+        return (-inf if lo is None else lo, inf if hi is None else hi, inf if v is None else v)
 
     def law_plant(self) -> tuple[float, float, float, float]:
         """What the laws invert and clip to: ``(mass, input_gain, u_min, u_max)`` of the nominal slave."""

@@ -3,7 +3,12 @@
 Deterministic for a seed (the link's random numbers are the only randomness), as fast as the CPU allows.
 Each tick: the master and the slave each take the newest sample their receiver holds, step, and hand their
 outgoing sample to their link direction; the links release what is due at the next tick (a 0 ms link delivers
-a sample sent at tick k at tick k+1).
+a sample sent at tick k at tick k+1). The scenario's link faults (``[[faults]]``, :meth:`BilateralScenario.link_params`)
+are part of each direction's link model; process faults (kills, network cuts) need real processes and are ignored.
+
+:func:`run_nodes` runs the same two sides through the real processes' node loop (:class:`link.node.Node`:
+encode/decode, receiver, watchdog and safe state, soft-start ramps, ``node.exchange_every``) over an in-memory
+transport, still tick by tick and deterministic: what a fault does to the runtime, without processes or clocks.
 
 Metrics (all from true signals, SI units; see :func:`metrics`):
 ``rms_position_error`` / ``max_position_error`` (x_s - alpha x_m), ``rms_force_error`` (F_m + beta F_s),
@@ -49,8 +54,8 @@ def run(sc: BilateralScenario) -> dict[str, np.ndarray]:
     task_s = task_law(sc, 1) if sc.arch == "c" else None
     m = MasterSide(sc.master, sc.arch, dt, sc.beta, task_m)
     s = SlaveSide(sc.slave, sc.arch, dt, sc.alpha, task_s, seed=sc.seed)   # seed: the PEA's sensor noise
-    l_ms = Link(sc.to_slave, seed=2 * sc.seed)
-    l_sm = Link(sc.to_master, seed=2 * sc.seed + 1)
+    l_ms = Link(sc.link_params("to_slave"), seed=2 * sc.seed)
+    l_sm = Link(sc.link_params("to_master"), seed=2 * sc.seed + 1)
     r_s, r_m = Receiver(), Receiver()          # the slave's receiver of master samples, and vice versa
     n = int(round(sc.duration_s / dt))
     rec = {k: np.empty(n) for k in ("t", "x_m", "x_s", "f_m", "f_s", "u_m", "u_s", "f_s_hat", "f_m_hat",
@@ -78,6 +83,117 @@ def run(sc: BilateralScenario) -> dict[str, np.ndarray]:
         a1, a2 = r_s.age(k), r_m.age(k)
         ages[k] = -1 if a1 is None else a1
         agem[k] = -1 if a2 is None else a2
+    return rec
+
+
+class _Loopback:
+    """An in-memory transport for one node: what it publishes in a tick reaches the peer's next drain."""
+
+    __slots__ = ("inbox", "outbox")
+
+    def __init__(self) -> None:
+        self.inbox: list = []
+        self.outbox: list = []
+
+    def publish(self, frame: bytes) -> None:
+        self.outbox.append(frame)
+
+    def drain(self) -> list:
+        frames, self.inbox = self.inbox, []
+        return frames
+
+
+def run_nodes(sc: BilateralScenario) -> dict[str, np.ndarray]:
+    """Run the scenario through two :class:`link.node.Node` loops (the processes' runtime) in lockstep.
+
+    Each tick both nodes step (read through their inline link, watchdog, law, write); the frames each one
+    published reach the other's next read, as between two processes on one tick grid. The sides are built as
+    the processes build them, with the processes' link seeds (slave ``2 seed``, master ``2 seed + 1``); the link
+    impairs what each node receives whatever ``node.placement`` says. Returns the true signals of :func:`run`
+    plus, per tick: ``safe_m`` / ``safe_s`` (1 while that node is in its safe state), ``age_m`` / ``age_s``
+    (ticks since that node last accepted a peer message, -1 before the first), ``peer_x_m`` / ``peer_f_m``
+    (the slave position and force the master's law used) and ``peer_x_s`` / ``peer_f_s`` (the master's, used
+    by the slave's law).
+
+    ``kill_master`` / ``kill_slave`` faults are emulated as a process would live them: from ``at_s`` that side
+    is gone (nothing stepped or sent; what was in flight to it is lost; its signals are NaN in the records), and
+    at ``at_s + duration_s`` a new side and node start afresh (new epoch, fresh link state; the slave's plant at
+    rest at the origin, the master's device where the operator's hand holds it), as a restarted process does, but without the process's start-up time. Other process kinds
+    (relay, network namespaces) need real processes and are ignored.
+    """
+    import dataclasses
+
+    from link.node import Node
+
+    dt = sc.dt_s
+    n = int(round(sc.duration_s / dt))
+    node_p = dataclasses.replace(sc.node, placement="inline")
+    down = {"master": [], "slave": []}
+    for f in sc.faults:
+        if f.kind in ("kill_master", "kill_slave"):
+            down[f.kind[5:]].append((int(round(f.at_s / dt)), int(round((f.at_s + f.duration_s) / dt))))
+
+    def new_master(tr):
+        side = MasterSide(sc.master, sc.arch, dt, sc.beta, task_law(sc, 0) if sc.arch == "c" else None)
+        return side, Node("master", side, node_p, tr, dt, link_in=sc.link_params("to_master"), seed=2 * sc.seed + 1)
+
+    def new_slave(tr):
+        side = SlaveSide(sc.slave, sc.arch, dt, sc.alpha, task_law(sc, 1) if sc.arch == "c" else None)
+        return side, Node("slave", side, node_p, tr, dt, link_in=sc.link_params("to_slave"), seed=2 * sc.seed)
+
+    tm, ts = _Loopback(), _Loopback()
+    m, nm = new_master(tm)
+    s, ns = new_slave(ts)
+    keys = ("t", "x_m", "x_s", "f_m", "f_s", "u_m", "u_s", "mode", "safe_m", "safe_s", "age_m", "age_s",
+            "peer_x_m", "peer_f_m", "peer_x_s", "peer_f_s")
+    rec = {k: np.full(n, np.nan) for k in keys}
+    (t_a, xm_a, xs_a, fm_a, fs_a, um_a, us_a, mode_a, sm_a, ss_a, am_a, as_a, pxm_a, pfm_a, pxs_a,
+     pfs_a) = (rec[k] for k in keys)
+    events = sorted({k for w in down.values() for ab in w for k in ab})
+    m_up = s_up = True
+    for k in range(n):
+        if events and k == events[0]:
+            events.pop(0)
+            m_now = not any(a <= k < b for a, b in down["master"])
+            s_now = not any(a <= k < b for a, b in down["slave"])
+            if m_now and not m_up:
+                tm.inbox.clear()
+                m, nm = new_master(tm)
+                m.place_at(k)     # as link/process.py does: the restarted device is where the hand holds it
+            if s_now and not s_up:
+                ts.inbox.clear()
+                s, ns = new_slave(ts)
+            m_up, s_up = m_now, s_now
+        t = k * dt
+        t_a[k] = t
+        if m_up:
+            xm_a[k] = m.state.x
+            fm_a[k] = -m.hand_force_on_device(t)
+            nm.step(k)
+            um_a[k] = m.u
+            sm_a[k] = nm.safe
+            am_a[k] = -1 if nm.last_arrival_tick is None else k - nm.last_arrival_tick
+            pxm_a[k], pfm_a[k] = nm.used
+        if s_up:
+            xs_a[k] = s.state.x
+            fs_a[k] = s.contact_force(t)
+            ns.step(k)
+            us_a[k] = s.u
+            mode_a[k] = 3 if ns.safe else getattr(getattr(s, "law_state", None), "mode", 0)
+            ss_a[k] = ns.safe
+            as_a[k] = -1 if ns.last_arrival_tick is None else k - ns.last_arrival_tick
+            pxs_a[k], pfs_a[k] = ns.used
+        # what one side published reaches the other's next read, if that side is running
+        if s_up:
+            ts.inbox += tm.outbox
+        tm.outbox.clear()
+        if m_up:
+            tm.inbox += ts.outbox
+        ts.outbox.clear()
+        if not m_up:
+            tm.inbox.clear()
+        if not s_up:
+            ts.inbox.clear()
     return rec
 
 

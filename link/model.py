@@ -39,6 +39,26 @@ Impairments, applied per message in this order (see :func:`step`):
    a second time (counted as ``duplicated``); the copy draws its own jitter and obeys the same ordering rule
    (without reordering it is released at or after the original, never before).
 
+Fault timeline (``faults``): a tuple of :class:`LinkFault` windows ``[at_s, at_s + duration_s)`` (converted
+to ticks like outages) during which the parameters in force differ from the base ones. Kinds:
+
+* ``outage``: everything sent in the window is dropped, exactly as an ``outages`` window;
+* ``burst_loss``: a Gilbert-Elliott chain with mean loss ``loss_prob`` (<= 0.5) and mean burst length
+  ``burst_len`` messages (:meth:`LinkParams.gilbert_elliott`) replaces the base chain; at the window's start
+  the chain's state is drawn from its stationary distribution, and it returns to the base chain (good state,
+  if the base has none) at the end;
+* ``jitter``: ``jitter_ms`` is added to the base jitter (the base distribution), and ``reorder`` (default
+  True: jittered messages may overtake) replaces the base ordering rule;
+* ``duplicate``: the duplication probability is the larger of the base's and the fault's ``duplicate_prob``;
+* ``delay``: ``delay_ms`` (<= 1000 ms) is added to the base delay. When the window ends, messages in flight
+  keep their release ticks; without reordering the ones sent after the end queue behind them (a FIFO
+  link's delay drops only once the queue has drained; the receiver then takes the newest).
+
+Overlapping windows combine (delays and jitters add, the last burst-loss window listed wins). The parameters in
+force change only at window edges, for messages sent from that tick on, as with :func:`set_params`; messages in
+flight keep their schedule. :meth:`LinkParams.at_tick` gives the parameters in force at a tick. The timeline
+costs one integer comparison per step.
+
 Run-time changes: the step function takes the parameters on every call, so new parameters apply from the
 next message sent; :func:`set_params` (or :meth:`Link.set_params`) does the same explicitly. Messages
 already in flight keep the release tick they were scheduled with; with ``reorder=False`` messages sent
@@ -65,8 +85,10 @@ from typing import Any, Sequence
 from common.params import ConfigError, Params, param
 
 __all__ = [
+    "FAULT_KINDS",
     "JITTER_DISTS",
     "Link",
+    "LinkFault",
     "LinkParams",
     "LinkState",
     "init_state",
@@ -91,6 +113,58 @@ def ms_to_ticks(ms: float, dt_s: float) -> int:
     return int(math.floor(ms / (dt_s * 1e3) + 0.5 + _TICK_EPS))
 
 
+FAULT_KINDS = ("outage", "burst_loss", "jitter", "duplicate", "delay")
+
+#: the parameter each link fault kind needs (> 0) and the ones it may set; every other one keeps its default
+_FAULT_NEEDS = {"outage": (), "burst_loss": ("loss_prob",), "jitter": ("jitter_ms",),
+                "duplicate": ("duplicate_prob",), "delay": ("delay_ms",)}
+_FAULT_MAY = {"outage": (), "burst_loss": ("loss_prob", "burst_len"), "jitter": ("jitter_ms", "reorder"),
+              "duplicate": ("duplicate_prob",), "delay": ("delay_ms",)}
+_FAULT_PARAMS = ("loss_prob", "burst_len", "jitter_ms", "reorder", "duplicate_prob", "delay_ms")
+
+_NEVER = 1 << 62  # "no further fault edge" (a tick no run reaches)
+
+
+@dataclasses.dataclass(frozen=True)
+class LinkFault(Params):
+    """One scripted impairment of one link direction during ``[at_s, at_s + duration_s)`` (module docstring,
+    "Fault timeline"). Only the parameters of its kind may be given; the others must keep their defaults."""
+
+    kind: str = param("outage", choices=FAULT_KINDS, help="what goes wrong (see the link model's docstring)")
+    at_s: float = param(0.0, unit="s", min=0.0, max=1e6, help="start of the fault, s since tick 0")
+    duration_s: float = param(1.0, unit="s", min=0.0, min_exclusive=True, max=1e6, help="how long it lasts")
+    loss_prob: float = param(0.0, min=0.0, max=0.5, help="burst_loss: mean loss rate of the Gilbert-Elliott chain")
+    burst_len: float = param(10.0, unit="messages", min=1.0, max=1e6,
+                             help="burst_loss: mean length of a loss burst")
+    jitter_ms: float = param(0.0, unit="ms", min=0.0, max=1000.0, help="jitter: extra random delay per message")
+    reorder: bool = param(True, help="jitter: let jittered messages overtake earlier ones")
+    duplicate_prob: float = param(0.0, min=0.0, max=1.0, help="duplicate: probability a message arrives twice")
+    delay_ms: float = param(0.0, unit="ms", min=0.0, max=1000.0, help="delay: extra one-way delay")
+
+    def check(self) -> None:
+        if self.kind not in _FAULT_NEEDS:
+            return                      # a subclass's own kinds (e.g. process faults) check themselves
+        name = type(self).__name__
+        for key in _FAULT_NEEDS[self.kind]:
+            if not getattr(self, key) > 0:
+                raise ConfigError(f"{name}.{key}: kind {self.kind!r} needs {key} > 0, got {getattr(self, key)!r}")
+        self._only_own(_FAULT_MAY[self.kind])
+        # burst_loss: loss_prob <= 0.5 and burst_len >= 1 make the good -> bad probability
+        # burst_len^-1 loss_prob / (1 - loss_prob) <= 1, so every such pair is reachable
+
+    def _only_own(self, allowed: tuple[str, ...]) -> None:
+        """ConfigError naming the first parameter set away from its default that this kind does not use."""
+        defaults = {f.name: f.default for f in dataclasses.fields(LinkFault)}
+        for key in _FAULT_PARAMS:
+            if key not in allowed and getattr(self, key) != defaults[key]:
+                raise ConfigError(f"{type(self).__name__}.{key}: not used by kind {self.kind!r} "
+                                  f"(it uses {', '.join(allowed) or 'no parameters'}); remove it")
+
+    def ticks(self, dt_s: float) -> tuple[int, int]:
+        """The fault's half-open tick range ``[first, end)`` for tick period ``dt_s``."""
+        return s_to_ticks(self.at_s, dt_s), s_to_ticks(self.at_s + self.duration_s, dt_s)
+
+
 @dataclasses.dataclass(frozen=True)
 class LinkParams(Params):
     """Impairments of one direction of the emulated link (see the module docstring for the semantics)."""
@@ -113,6 +187,8 @@ class LinkParams(Params):
     duplicate_prob: float = param(0.0, min=0.0, max=1.0, help="probability that a message is delivered twice")
     outages: tuple[tuple[float, float], ...] = param(
         (), unit="s", help="(start_s, duration_s) windows during which everything sent is dropped")
+    faults: tuple[LinkFault, ...] = param((), help="scripted fault windows (outage, burst_loss, jitter, "
+                                                       "duplicate, delay) applied on top of these parameters")
 
     def check(self) -> None:
         windows = []
@@ -148,7 +224,8 @@ class LinkParams(Params):
     @property
     def outage_ticks(self) -> tuple[tuple[int, int], ...]:
         """Outage windows as sorted, merged, non-empty half-open tick ranges ``(first_tick, end_tick)``."""
-        spans = sorted((s_to_ticks(s, self.dt_s), s_to_ticks(s + d, self.dt_s)) for s, d in self.outages)
+        spans = sorted([(s_to_ticks(s, self.dt_s), s_to_ticks(s + d, self.dt_s)) for s, d in self.outages]
+                       + [f.ticks(self.dt_s) for f in self.faults if f.kind == "outage"])
         merged: list[list[int]] = []
         for a, b in spans:
             if b <= a:
@@ -163,6 +240,42 @@ class LinkParams(Params):
     def ge_configured(self) -> bool:
         """True if the Gilbert-Elliott chain is active: it can leave the good state or lose messages in it."""
         return self.ge_good_to_bad_prob > 0.0 or self.ge_loss_good_prob > 0.0
+
+    @property
+    def fault_edges(self) -> tuple[int, ...]:
+        """Sorted ticks at which the set of active non-outage faults can change (window starts and ends)."""
+        edges = set()
+        for f in self.faults:
+            if f.kind != "outage":
+                a, b = f.ticks(self.dt_s)
+                if b > a:
+                    edges.update((a, b))
+        return tuple(sorted(edges))
+
+    def at_tick(self, tick: int) -> "LinkParams":
+        """The parameters in force for messages sent at ``tick``: the base ones with the non-outage faults
+        active at ``tick`` applied (module docstring, "Fault timeline"); ``faults`` and ``outages`` carried
+        unchanged (outages are applied per message by the step). Returns ``self`` when no such fault is active."""
+        active = [f for f in self.faults if f.kind != "outage" and f.ticks(self.dt_s)[0] <= tick < f.ticks(self.dt_s)[1]]
+        if not active:
+            return self
+        ch: dict[str, Any] = {}
+        delay, jitter = self.delay_ms, self.jitter_ms
+        dup = self.duplicate_prob
+        for f in active:
+            if f.kind == "delay":
+                delay += f.delay_ms
+            elif f.kind == "jitter":
+                jitter += f.jitter_ms
+                ch["reorder"] = f.reorder
+            elif f.kind == "duplicate":
+                dup = max(dup, f.duplicate_prob)
+            elif f.kind == "burst_loss":
+                r = 1.0 / f.burst_len
+                ch.update(ge_good_to_bad_prob=r * f.loss_prob / (1.0 - f.loss_prob), ge_bad_to_good_prob=r,
+                          ge_loss_good_prob=0.0, ge_loss_bad_prob=1.0)
+        ch.update(delay_ms=min(delay, 60_000.0), jitter_ms=min(jitter, 60_000.0), duplicate_prob=dup)
+        return dataclasses.replace(self, **ch)
 
     @classmethod
     def gilbert_elliott(cls, mean_loss_prob: float, mean_burst_len: float, **others: Any) -> "LinkParams":
@@ -209,14 +322,15 @@ class LinkState:
     ``order`` counts the copies ever scheduled; ``sent`` and ``delivered`` are derived from it so that the
     hot path updates no counter in the common case. Fields whose names start with ``_`` are caches of the
     current parameters (in ticks) kept by :func:`step`/:func:`set_params`; do not set them, and do not
-    replace ``rng`` (its bound ``random`` method is cached).
+    replace ``rng`` (its bound ``random`` method is cached). ``params`` is the base parameters the state was
+    configured with; ``effective`` the parameters in force now (``params`` with the active faults applied).
     """
 
     __slots__ = (
         "rng", "params", "queue", "fifo", "order", "last_release", "ge_bad",
         "dropped_loss", "dropped_outage", "duplicated",
         "_delay", "_jit", "_jit_exp", "_loss", "_ge_on", "_ge_pgb", "_ge_pbg", "_ge_lg", "_ge_lb", "_dup",
-        "_o_first", "_o_end", "_plain", "_cfg",
+        "_o_first", "_o_end", "_plain", "_cfg", "_edges", "_f_next", "effective",
     )
 
     rng: random.Random
@@ -267,10 +381,40 @@ def init_state(params: LinkParams, seed: int = 0) -> LinkState:
 
 
 def _configure(s: LinkState, p: LinkParams) -> None:
-    """Adopt ``p`` for messages sent from now on; in-flight messages keep their release ticks."""
+    """Adopt ``p`` for messages sent from now on; in-flight messages keep their release ticks. Its fault
+    timeline is applied from the next step on (the first step re-evaluates which faults are active)."""
     if not isinstance(p, LinkParams):
         raise ConfigError(f"link parameters: expected LinkParams, got {type(p).__name__}")
     s.params = p
+    spans = p.outage_ticks
+    s._o_first = [a for a, _ in spans]
+    s._o_end = [b for _, b in spans]
+    s._edges = p.fault_edges
+    s._f_next = s._edges[0] if s._edges else _NEVER
+    _apply(s, p)
+
+
+def _advance_faults(s: LinkState, tick: int) -> None:
+    """At or past a fault edge: adopt the parameters in force at ``tick`` and find the next edge."""
+    edges = s._edges
+    i = bisect_right(edges, tick)
+    s._f_next = edges[i] if i < len(edges) else _NEVER
+    eff = s.params.at_tick(tick)
+    old = s.effective
+    if eff == old:
+        return
+    ge_old = (old.ge_good_to_bad_prob, old.ge_bad_to_good_prob, old.ge_loss_good_prob, old.ge_loss_bad_prob)
+    _apply(s, eff)
+    ge_new = (eff.ge_good_to_bad_prob, eff.ge_bad_to_good_prob, eff.ge_loss_good_prob, eff.ge_loss_bad_prob)
+    if ge_new != ge_old and eff.ge_configured:
+        # a burst-loss window opens (or changes): start its chain from its stationary distribution
+        total = eff.ge_good_to_bad_prob + eff.ge_bad_to_good_prob
+        s.ge_bad = s.rng.random() < (eff.ge_good_to_bad_prob / total if total > 0.0 else 0.0)
+
+
+def _apply(s: LinkState, p: LinkParams) -> None:
+    """Fill the state's caches from the parameters in force ``p`` (outage windows are the base's)."""
+    s.effective = p
     s._delay = p.delay_ticks
     s._jit = p.jitter_ticks
     s._jit_exp = p.jitter_dist == "exponential"
@@ -283,9 +427,6 @@ def _configure(s: LinkState, p: LinkParams) -> None:
     s._ge_lg = p.ge_loss_good_prob
     s._ge_lb = p.ge_loss_bad_prob
     s._dup = p.duplicate_prob
-    spans = p.outage_ticks
-    s._o_first = [a for a, _ in spans]
-    s._o_end = [b for _, b in spans]
     s._cfg = (s.rng.random, s._loss, s._dup, s._jit, s._jit_exp, s._ge_on)
     s._plain = not (s._jit > 0.0 or s._loss > 0.0 or s._ge_on or s._dup > 0.0)  # delay (and outages) only
     want_fifo = not p.reorder
@@ -418,6 +559,8 @@ def step(params: LinkParams, state: LinkState, messages_in: Sequence[Any], tick:
     """
     if params is not state.params:
         _configure(state, params)
+    if tick >= state._f_next:
+        _advance_faults(state, tick)
     if messages_in:
         _ingest(state, messages_in, tick)
     q = state.queue
@@ -445,6 +588,8 @@ class Link:
         s = self.state
         if self.params is not s.params:
             _configure(s, self.params)
+        if tick >= s._f_next:
+            _advance_faults(s, tick)
         if messages_in:
             _ingest(s, messages_in, tick)
         q = s.queue
@@ -479,6 +624,16 @@ class Link:
     @property
     def in_flight(self) -> int:
         return len(self.state.queue)
+
+    @property
+    def delay_ticks(self) -> int:
+        """The constant one-way delay in force now (ticks), delay faults included."""
+        return self.state._delay
+
+    @property
+    def effective(self) -> LinkParams:
+        """The parameters in force now: :attr:`params` with the active faults applied."""
+        return self.state.effective
 
     def counters(self) -> dict[str, int]:
         """The counters as a dict (see :class:`LinkState`)."""

@@ -12,7 +12,16 @@ optionally the inline link model that impairs what this node receives. Each tick
    clock* (no clock sync between hosts needed), the node is in its safe state: the slave holds its position
    under its force limit (its law sees the peer at the slave's own position and no force), the master fades
    the force it renders to zero over ``fade_ms`` (its law sees the peer's force ramp to 0). When fresh data
-   returns, the peer's signals are ramped back in over ``ramp_ms`` (soft start), so nothing jumps;
+   returns, the peer's signals are ramped back in over ``ramp_ms`` (soft start), so nothing jumps. The same
+   ramp runs at start (the slave is held where it is until the master's first data, then the reference moves
+   from there to the master linearly), after an emergency-stop clear, and when the peer restarts (a new
+   epoch) even if the watchdog never expired, and when the data jumps ahead (a long delay ended: the sender's
+   tick advanced more than the watchdog limit beyond the ticks elapsed here). The position ramp closes the gap
+   between what the side used and the live peer position, at most ``reengage_speed_rad_s`` for the slave, so a
+   re-engaging slave does not run into the wall; the peer's own motion passes through;
+2b. **emergency stop** (:mod:`link.estop`): every ``estop_poll_ms`` the node polls its estop channel (never
+   blocking); a latched stop, or the peer's estop flag turning on, puts the side in its safe state as above
+   until an explicit clear. Events (tick, kind, source, latency) go into :meth:`Node.summary`;
 3. **update**: the side's pure step with the (possibly blended) peer sample;
 4. **write**: encode and publish this side's message every ``exchange_every`` ticks;
 5. telemetry goes into a preallocated recorder (if any).
@@ -37,8 +46,9 @@ from common.bilateral import PeerSample
 from common.messages import (MasterMsg, RejectCounter, SlaveMsg, encode_master_fields, encode_slave_fields,
                              try_decode)
 from common.params import Params, param
+from link.estop import EstopLatch
 from link.model import Link, LinkParams
-from link.receiver import Receiver
+from link.receiver import Receiver, ReceiverParams
 
 
 @dataclasses.dataclass(frozen=True)
@@ -53,6 +63,17 @@ class NodeParams(Params):
                                                  "safe state (and at start)", min=0.0)
     exchange_every: int = param(1, unit="ticks", help="publish every N ticks (the relay on 2 cores needs > 1)",
                                 min=1)
+    # 0.15 rad/s: touching the demo's wall (2 N·m/rad) at this speed raises the contact force by 10 % of its
+    # 30 mN·m limit in 10 ms, the reliability issue's recovery-jump goal (v <= 0.1 F_limit / (K_wall 10 ms))
+    reengage_speed_rad_s: float = param(0.15, unit="rad/s",
+                                        help="slave: while re-engaging (start, after the safe state, a peer "
+                                             "restart, or data jumping ahead when a long delay ends) the gap "
+                                             "between the held and the live master position closes no faster "
+                                             "than this (master rad/s), nor faster than the ramp_ms ramp; the "
+                                             "operator's own motion passes through; 0: the time ramp alone",
+                                        min=0.0)
+    estop_poll_ms: float = param(0.5, unit="ms", help="how often the loop polls its emergency-stop channel",
+                                 min=0.0, min_exclusive=True)
     placement: str = param("inline", help="inline: impair what each node receives, inside the node; relay: "
                                           "a separate teleop-link process impairs (nodes then apply none)",
                            choices=("inline", "relay"))
@@ -70,7 +91,7 @@ class Node:
 
     def __init__(self, role: str, side, params: NodeParams, transport, dt_s: float,
                  link_in: LinkParams | None = None, seed: int = 0, key: bytes | None = None,
-                 sender: str | None = None, recorder=None):
+                 sender: str | None = None, recorder=None, estop=None):
         if role not in ("master", "slave"):
             raise ValueError(f"role must be master or slave, got {role!r}")
         self.role = role
@@ -84,7 +105,9 @@ class Node:
         self.expect = SlaveMsg if role == "master" else MasterMsg
         self.link = Link(link_in, seed=seed) if (link_in is not None and params.placement == "inline") else None
         self.link_delay_ticks = link_in.delay_ticks if self.link is not None else 0
-        self.receiver = Receiver()
+        # a peer's epoch is its start time (ns): a replay of an earlier run's frames (an older epoch) never
+        # takes over; a restart after the wall clock stepped back is rejected until this side restarts too
+        self.receiver = Receiver(ReceiverParams(epoch_rule="increases"))
         self.rejects = RejectCounter()
         self.recorder = recorder
         self.seq = 0
@@ -108,8 +131,21 @@ class Node:
         self._ages = np.empty(_AGE_RING)
         self._n_ages = 0
         self.force_limit = float(min(max(getattr(side, "force_limit", 0.0), 0.0), 1e6))
-        self.estop = False            # latched when a peer message carries the estop flag
+        # emergency stop: a link.estop.Estop (latch + channel), or just a latch fed by the peer's flag
+        self.estop_ctl = estop
+        self.estop_latch = estop.latch if estop is not None else EstopLatch()
+        self.estop_poll_ticks = max(1, int(round(params.estop_poll_ms * 1e-3 / dt_s)))
+        self.estop = False            # the latch's state this tick (sent as the estop flag)
         self.force_safe = False       # set by the process while it shuts down
+        self._peer_epoch: int | None = None
+        self._reengage = False        # the peer restarted (new epoch) while data stayed fresh: ramp again
+        self.reengagements = 0
+        self.skip_aheads = 0          # accepted messages whose delay dropped by more than the watchdog limit
+        self._prev_sent_tick: int | None = None
+        self._prev_arrival: int | None = None
+        self._gap0 = 0.0              # re-engagement: used minus live peer position when the ramp started
+        self._gap = 0.0               # ... and now (0 once re-engaged)
+        self.reengage_step = params.reengage_speed_rad_s * dt_s if role == "slave" else 0.0
 
     # -- read --------------------------------------------------------------------------------------------
     def _read(self, k: int) -> None:
@@ -129,8 +165,26 @@ class Node:
                 if age >= 0.0:
                     self._ages[self._n_ages % _AGE_RING] = age
                     self._n_ages += 1
-                if msg.estop:
-                    self.estop = True
+                if msg.epoch != self._peer_epoch:
+                    if self._peer_epoch is not None:
+                        self._reengage = True
+                        self.reengagements += 1
+                    self._peer_epoch = msg.epoch
+                    self._prev_sent_tick = None
+                self.estop_latch.peer_flag(msg.estop, msg.epoch, k, now)
+        if self.last_arrival_tick == k:
+            # what the side will use now against what it used last: if the sender's tick advanced more than the
+            # watchdog limit beyond the ticks elapsed here, the data jumped ahead (a long delay ended and the
+            # queued samples arrived together or were skipped): the peer may have moved far, so ramp again
+            latest = self.receiver.latest
+            if self._prev_sent_tick is not None and \
+                    (latest.sent_tick - self._prev_sent_tick) - (k - self._prev_arrival) > self.watchdog_ticks:
+                self._reengage = True
+                self.skip_aheads += 1
+            self._prev_sent_tick, self._prev_arrival = latest.sent_tick, k
+        if self.estop_ctl is not None and k % self.estop_poll_ticks == 0:
+            self.estop_ctl.poll(k)
+        self.estop = self.estop_latch.active
 
     # -- watchdog and blending ---------------------------------------------------------------------------
     def _peer_for_side(self, k: int) -> PeerSample | None:
@@ -143,6 +197,14 @@ class Node:
             self.safe = False
             self.resume_tick = k
             self.blend_from = self.used
+            self._reengage = False
+            self._gap0 = self._gap = self.blend_from[0] - msg.position
+        elif fresh and self._reengage:
+            # a new peer epoch (or data jumping ahead) without a silence: re-engage with the same ramp
+            self._reengage = False
+            self.resume_tick = k
+            self.blend_from = self.used
+            self._gap0 = self._gap = self.blend_from[0] - msg.position
         elif not fresh and not self.safe:
             self.safe = True
             self.safe_since = k
@@ -164,8 +226,20 @@ class Node:
             pos, force = msg.position, msg.force
             w = min(1.0, (k - self.resume_tick) / self.ramp_ticks) if self.resume_tick is not None else 1.0
             if w < 1.0:
-                pos = self.blend_from[0] + w * (pos - self.blend_from[0])
                 force = self.blend_from[1] + w * (force - self.blend_from[1])
+            if self._gap != 0.0:
+                # re-engagement: the gap between what the side saw and the live peer position closes over
+                # ramp_ms, and (slave) no faster than reengage_speed; the peer's own motion passes through
+                g_time = (1.0 - w) * self._gap0
+                step = self.reengage_step
+                if step > 0.0:
+                    g = self._gap
+                    g_rate = g - step if g > step else (g + step if g < -step else 0.0)
+                    g = g_time if abs(g_time) >= abs(g_rate) else g_rate
+                else:
+                    g = g_time
+                self._gap = g
+                pos = pos + g
         self.used = (pos, force)
         if msg is None and self.safe and self.role == "master":
             return None
@@ -220,6 +294,10 @@ class Node:
             "one_way_age_ms": {"p50": None if q(0.5) is None else 1e3 * q(0.5),
                                "p99": None if q(0.99) is None else 1e3 * q(0.99)},
             "safe_state_entries": self.safe_entries,
+            "reengagements_new_epoch": self.reengagements,
+            "reengagements_skip_ahead": self.skip_aheads,
+            "estop": self.estop_ctl.summary() if self.estop_ctl is not None else self.estop_latch.summary(),
+            "reference_limited_ticks": getattr(self.side, "reference_limited_ticks", None),
             "inline_link": self.link.counters() if self.link is not None else None,
         }
 

@@ -7,12 +7,16 @@
 2. tries real-time setup (SCHED_FIFO, /dev/cpu_dma_latency, mlockall) *before* opening Zenoh so Zenoh's
    threads inherit it, warning (never failing) where it is not permitted;
 3. opens one Zenoh session on explicit endpoints (multicast scouting and gossip off; listening on a non-loopback
-   address warns while the link is not secured), publishes its own state and subscribes to the peer's;
+   address warns while the link is not secured), publishes its own state and subscribes to the peer's; with
+   ``--secure DIR`` (:mod:`link.secure`) over mutual TLS with access control, every frame HMAC-signed;
 4. runs the :class:`link.node.Node` loop on an absolute-deadline clock (phase: master 0, slave half a period),
-   integrating missed ticks after an overrun, recording telemetry into a preallocated buffer that a background
-   thread hands to Rerun (``send_columns``) four times a second;
-5. on SIGINT/SIGTERM or at the end of ``--duration-s``: enters its safe state for a moment, flushes the
-   telemetry, writes ``summary.json`` and ``records.npz`` into ``--out``, closes the session, exits 0.
+   integrating missed ticks after an overrun, recording one row per tick (held ticks too, ``timing/held`` = 1)
+   into a shared-memory ring that a telemetry child process drains four times a second into the tick log
+   ``--out/<role>.ticklog`` (``common.runtime.ticklog``: checksummed chunks, readable after a SIGKILL up to the
+   last chunk) and, unless ``--rerun off``, to Rerun (``send_columns``);
+5. on SIGINT/SIGTERM or at the end of ``--duration-s``: enters its safe state for a moment, lets the child
+   flush, writes ``summary.json`` (``ticks_run`` = ``ticks_logged`` = rows in the log, ticks ``first_tick`` ..
+   ``end_tick - 1``) and ``records.npz`` (the log's columns) into ``--out``, closes the session, exits 0.
 """
 
 from __future__ import annotations
@@ -21,6 +25,7 @@ import argparse
 import dataclasses
 import json
 import math
+import os
 import signal
 import sys
 import threading
@@ -30,6 +35,7 @@ from typing import Callable
 
 import numpy as np
 
+from common.cliparse import ArgumentParser
 from common.config import ConfigError, apply_overrides, dump_toml, load_toml, merge, to_dict
 from common.params import Params
 from common.provenance import git_commit, versions
@@ -37,14 +43,17 @@ from link.node import Node
 
 #: Telemetry channels, one Rerun entity each under /<side>/ (the blueprint groups position, force, timing/link).
 CHANNELS = ("position/true", "position/measured", "position/peer", "force/peer", "force/true", "force/estimated",
-            "control/u", "control/mode", "link/safe", "link/age_ms", "timing/lateness_us")
+            "control/u", "control/mode", "link/safe", "link/age_ms", "timing/lateness_us", "timing/held")
 FLUSH_S = 0.25
+#: The shared-memory ring between the loop and the telemetry child holds this much (s): the child may fall
+#: this far behind (niced, busy sending to Rerun) before a row is dropped. 10 s = 100,000 rows, ~10 MB.
+LOG_RING_S = 10.0
 LOOP_PRIORITY = 80
 
 
 def build_parser(role: str) -> argparse.ArgumentParser:
     other = "slave" if role == "master" else "master"
-    p = argparse.ArgumentParser(
+    p = ArgumentParser(
         prog=f"teleop-{role}",
         description=f"The {role} side of the bilateral teleoperator as a 10 kHz process over Eclipse Zenoh. "
                     f"It runs its own plant simulation and its side of the scenario's architecture, exchanging "
@@ -61,6 +70,10 @@ def build_parser(role: str) -> argparse.ArgumentParser:
                    help="Zenoh endpoint to connect to, e.g. tcp/HOST:7447 (repeatable). Default: the master "
                         "connects to tcp/127.0.0.1:7447")
     p.add_argument("--zenoh-config", metavar="FILE", default="", help="a Zenoh JSON5 config file, loaded first")
+    p.add_argument("--secure", metavar="DIR", default=None,
+                   help="secure profile from 'teleop pki init DIR': mutual TLS with the role's certificate, "
+                        "access control by certificate name, HMAC-signed messages; endpoints must be tls/ "
+                        "(default endpoint then tls/127.0.0.1:7447). See docs/security.md")
     p.add_argument("--session", default="default", help="session name in the key expressions (default: default)")
     p.add_argument("--duration-s", type=float, default=None, help="run time in s (default: the scenario's)")
     p.add_argument("--out", metavar="DIR", default=None, help=f"run folder (default: runs/{role}-TIMESTAMP)")
@@ -96,39 +109,32 @@ def load_scenario(cls: type, path: str | None, overrides) -> Params:
 
 
 class _Telemetry:
-    """Per-tick telemetry: a local recorder (kept for records.npz) and, unless Rerun is off, a child process
-    that sends the same rows to Rerun (sending from the loop's own process raised deadline misses 10-20x)."""
+    """Per-tick telemetry: the loop writes each row into a shared-memory ring; a child process appends the rows
+    to the tick log (``<out>/<role>.ticklog``, every ``FLUSH_S``) and, unless Rerun is off, sends them to Rerun
+    (sending or writing from the loop's own process raised deadline misses 10-20x). ``records.npz`` is made from
+    the log at the end, so the loop process holds no growing buffer (flat memory over a long run)."""
 
-    def __init__(self, recorder, child):
-        self.recorder = recorder
+    def __init__(self, child, log_path: Path):
         self.child = child
-        self.batches: list[dict] = []
-
-    def record(self, tick, values):
-        self.recorder.record(tick, values)
-        if self.child is not None:
-            self.child.record(tick, values)
-
-    def flush(self):
-        b = self.recorder.flush()
-        if len(b["tick"]):
-            self.batches.append(b)
+        self.log_path = log_path
+        self.record = child.record
 
     def close(self) -> dict:
-        self.flush()
-        out = {}
-        if self.child is not None:
-            try:
-                self.child.close()
-                out = self.child.stats()
-            except Exception as e:  # telemetry never fails the run
-                out = {"error": str(e)}
-        return out
+        try:
+            final = self.child.close()
+            return dict(final, warnings=list(self.child.warnings))
+        except Exception as e:  # telemetry never fails the run
+            return {"error": str(e)}
 
-    def records(self) -> dict:
-        if not self.batches:
-            return {}
-        return {k: np.concatenate([b[k] for b in self.batches]) for k in self.batches[0]}
+    def records(self) -> tuple[dict, dict]:
+        """The log's columns and its description (rows, ticks, gaps, torn tail), or ({}, {"error": ...})."""
+        from common.runtime.ticklog import TickLogError, describe, open_log
+
+        try:
+            log = open_log(self.log_path)
+        except TickLogError as e:
+            return {}, {"error": str(e)}
+        return (log.columns() if log.n_rows else {}), describe(log)
 
 
 def main(role: str, build_side: Callable, scenario_cls: type, argv=None) -> int:
@@ -141,8 +147,8 @@ def main(role: str, build_side: Callable, scenario_cls: type, argv=None) -> int:
 
 
 def _run(role, build_side, scenario_cls, args) -> int:
-    from common.runtime.clock import RealtimeClock, gc_freeze_after_setup, realtime_setup
-    from common.runtime.recorder import Recorder, TelemetryProcess
+    from common.runtime.clock import CpuPlan, RealtimeClock, cpu_plan, gc_freeze_after_setup, realtime_setup
+    from common.runtime.recorder import TelemetryProcess
     from link.transport import ZenohEndpointConfig, ZenohTransport, build_zenoh_config, keys
 
     sc = load_scenario(scenario_cls, args.scenario, args.overrides)
@@ -158,42 +164,56 @@ def _run(role, build_side, scenario_cls, args) -> int:
         np_over["placement"] = args.placement
     node_params = dataclasses.replace(sc.node, **np_over)
     out = Path(args.out or f"runs/{role}-{time.strftime('%Y%m%d-%H%M%S')}")
-    out.mkdir(parents=True, exist_ok=True)
     mode, url, path = _rerun_mode(args.rerun, out, role)
-    listen = tuple(args.listen) or (("tcp/127.0.0.1:7447",) if role == "slave" else ())
-    connect = tuple(args.connect) or (("tcp/127.0.0.1:7447",) if role == "master" else ())
+    default_ep = "tls/127.0.0.1:7447" if args.secure else "tcp/127.0.0.1:7447"
+    # the default endpoints apply only without a --zenoh-config file (the file's own lists are used otherwise)
+    use_default = not args.zenoh_config
+    listen = tuple(args.listen) or ((default_ep,) if role == "slave" and use_default else ())
+    connect = tuple(args.connect) or ((default_ep,) if role == "master" and use_default else ())
     zcfg = ZenohEndpointConfig(listen=listen, connect=connect, config_file=args.zenoh_config)
-    _, warnings = build_zenoh_config(zcfg)
+    from link.secure import load as load_secure
+    secure_extra, msg_key = load_secure(args.secure, role, args.session, listen, connect)
+    _, warnings = build_zenoh_config(zcfg, secure_extra)
+    k_master, k_slave = keys(args.session)
+    # every input is checked: only now is anything created
+    out.mkdir(parents=True, exist_ok=True)
     for w in warnings:
         print(f"teleop-{role}: warning: {w}", file=sys.stderr)
     side = build_side(sc)
     dt = sc.dt_s
     rec_id = args.recording_id or f"teleop-{args.session}"
-    child = None
-    if mode != "off":
-        # the telemetry child must start before the real-time setup (it would inherit SCHED_FIFO)
-        child = TelemetryProcess(CHANNELS, capacity_ticks=int(8 * FLUSH_S / dt), dt_s=dt, interval_s=FLUSH_S,
-                                 blueprint=(role == "master"), recording_id=rec_id, app_id="teleop", side=role,
-                                 mode=mode, url=url, path=path)
-        for w in child.warnings:
-            print(f"teleop-{role}: warning: {w}", file=sys.stderr)
-    telemetry = _Telemetry(Recorder(CHANNELS, capacity_ticks=int(2 * FLUSH_S / dt)), child)
-    # real time next, before Zenoh opens, so Zenoh's threads inherit the policy
+    # the telemetry child (tick log always, Rerun unless off) must start before the real-time setup (it would
+    # inherit SCHED_FIFO)
+    log_path = out / f"{role}.ticklog"
+    try:
+        child = TelemetryProcess(CHANNELS, capacity_ticks=int(LOG_RING_S / dt), dt_s=dt, interval_s=FLUSH_S,
+                                 blueprint=(role == "master" and mode != "off"), recording_id=rec_id,
+                                 app_id="teleop", side=role, mode=mode, url=url, path=path, log_path=log_path,
+                                 log_meta={"side": role, "session": args.session, "pid": os.getpid(),
+                                           "start_at": args.start_at})
+    except OSError as e:
+        raise ConfigError(f"--out: cannot create the tick log {log_path}: {e.strerror or e}") from None
+    for w in child.warnings:
+        print(f"teleop-{role}: warning: {w}", file=sys.stderr)
+    telemetry = _Telemetry(child, log_path)
     # Zenoh opens first, so its runtime threads stay SCHED_OTHER; then the loop thread alone goes SCHED_FIFO.
     # Measured on 2 vCPUs with both sides on one host: with Zenoh's threads FIFO too (inherited) the misses
     # were 3x lower, but the two processes then exceeded the kernel's real-time budget (sched_rt_runtime_us,
     # 95 %) and throttling stopped both for up to 50 ms, during which the plants ran on with held inputs.
-    k_master, k_slave = keys(args.session)
     pub, sub = (k_master, k_slave) if role == "master" else (k_slave, k_master)
     if node_params.placement == "relay":
         pub = pub.replace("/state", "/raw")      # the relay forwards raw -> state with the impairment
-    transport = ZenohTransport(zcfg, pub, sub)
+    # pinning (cpu_plan): this loop on its own CPU, this process's Zenoh threads on the others
+    plan = CpuPlan(None, None) if args.no_realtime else cpu_plan(role)
+    transport = ZenohTransport(zcfg, pub, sub, extra_config=secure_extra, thread_cpus=plan.zenoh)
+    from link.estop import Estop, ZenohKeyChannel, estop_key   # teleop/<session>/estop on the same session
+    estop = Estop(ZenohKeyChannel(transport._session, estop_key(args.session)), key=msg_key)
     if not args.no_realtime:
-        for w in realtime_setup(priority=LOOP_PRIORITY):
+        for w in realtime_setup(priority=LOOP_PRIORITY, cpu=plan.loop):
             print(f"teleop-{role}: warning: {w}", file=sys.stderr)
-    link_in = sc.to_master if role == "master" else sc.to_slave
+    link_in = sc.link_params("to_master" if role == "master" else "to_slave")   # the scenario's faults included
     node = Node(role, side, node_params, transport, dt, link_in=link_in,
-                seed=(2 * sc.seed + (1 if role == "master" else 0)))
+                seed=(2 * sc.seed + (1 if role == "master" else 0)), key=msg_key, estop=estop)
     stop = threading.Event()
 
     def on_signal(signum, frame):
@@ -215,34 +235,45 @@ def _run(role, build_side, scenario_cls, args) -> int:
         start_ns = None
     gc_freeze_after_setup()
     n_ticks = int(round(duration / dt))
-    flush_every = max(1, int(FLUSH_S / dt))
-    state = {"late_us": 0.0}
+    # every tick gets one record, a held one too (an overrun's missed deadlines, integrated with the held input:
+    # timing/held = 1, timing/lateness_us = how long after its deadline it was integrated)
+    state = {"late_us": 0.0, "held": 0.0, "mode": 0.0, "held_n": 0}
 
     def record(nd, kk, out_sample, peer):
         s = nd.side
         age = (kk - nd.last_arrival_tick) if nd.last_arrival_tick is not None else -1
+        mode = state["mode"] = float(getattr(out_sample, "mode", 0)) if out_sample is not None else state["mode"]
         telemetry.record(kk, (s.state.x, s.x_meas, nd.used[0], nd.used[1], s.true_force(kk * dt), s.f_hat, s.u,
-                              float(getattr(out_sample, "mode", 0)), 1.0 if nd.safe else 0.0, age * dt * 1e3,
-                              state["late_us"]))
+                              mode, 1.0 if nd.safe else 0.0, age * dt * 1e3, state["late_us"], state["held"]))
 
     node.recorder = record
     t_start = time.monotonic()
+    if start_ns is not None and not stop.is_set():
+        # the clock's first deadline is the first grid point after now: from half a period before tick 0's
+        # instant that is tick 0's (never an earlier grid point, which would count ticks below 0)
+        lead_s = (start_ns - period_ns // 2 - time.monotonic_ns()) * 1e-9
+        if lead_s > 0:
+            time.sleep(lead_s)
     clock.wait()
     if start_ns is None:
         start_ns = clock.deadline_ns - phase_ns
-    k = max(0, (clock.deadline_ns - phase_ns - start_ns) // period_ns)
-    last_flush = k
+    k = first_tick = max(0, (clock.deadline_ns - phase_ns - start_ns) // period_ns)
+    if first_tick > 0 and hasattr(side, "place_at"):
+        side.place_at(first_tick)     # a (re)started master: its device is where the operator's hand holds it
     try:
         while k < n_ticks and not stop.is_set():
             state["late_us"] = (time.monotonic_ns() - clock.deadline_ns) * 1e-3
             node.step(k)
-            if k - last_flush >= flush_every:
-                telemetry.flush()
-                last_flush = k
             clock.wait()
             k_next = (clock.deadline_ns - phase_ns - start_ns) // period_ns
-            for j in range(k + 1, min(k_next, n_ticks)):   # overrun: the plant moves on with the held input
-                node.hold_step(j)
+            if k_next > k + 1:   # overrun: the plant moves on with the held input, each held tick recorded
+                state["held"] = 1.0
+                for j in range(k + 1, k_next):
+                    node.hold_step(j)
+                    state["late_us"] = (time.monotonic_ns() - start_ns - phase_ns - j * period_ns) * 1e-3
+                    record(node, j, None, None)
+                state["held"] = 0.0
+                state["held_n"] += k_next - k - 1
             k = k_next
         # safe state for a moment before leaving (the slave holds, the master fades)
         node.force_safe = True
@@ -256,14 +287,20 @@ def _run(role, build_side, scenario_cls, args) -> int:
         summary = node.summary()
         summary.update({
             "side": role, "zenoh_id": transport.zenoh_id, "architecture": getattr(sc, "arch", None),
-            "duration_s": time.monotonic() - t_start, "ticks_run": k, "ticks_planned": n_ticks,
+            "secure": bool(args.secure),
+            "duration_s": time.monotonic() - t_start, "ticks_run": k - first_tick, "first_tick": first_tick,
+            "end_tick": k, "ticks_held": state["held_n"], "ticks_planned": n_ticks,
             "deadline_miss_ratio": cstats.get("miss_fraction"), "clock": cstats,
             "transport": transport.counters() if hasattr(transport, "counters") else None,
             "rerun": {"mode": mode, "file": path, "telemetry": tstats},
-            "recorder_dropped": telemetry.recorder.dropped,
+            "recorder_dropped": tstats.get("dropped"),
             "commit": git_commit(), "versions": versions(),
         })
-        recs = telemetry.records()
+        recs, summary["log"] = telemetry.records()
+        summary["ticks_logged"] = summary["log"].get("rows", 0)
+        if summary["ticks_logged"] != summary["ticks_run"]:
+            print(f"teleop-{role}: warning: the tick log {log_path} holds {summary['ticks_logged']} of the "
+                  f"{summary['ticks_run']} ticks run ({summary['log'].get('error') or tstats})", file=sys.stderr)
         if recs:
             np.savez(out / "records.npz", **recs)
             summary["metrics"] = side_metrics(role, recs, sc)

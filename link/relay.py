@@ -11,6 +11,12 @@ returns the current parameters of both directions as JSON; a query whose payload
 flight keep their schedule) and returns the new parameters, or an error naming the bad key.
 ``teleop link get|set`` wraps these queries.
 
+Secure profile (``--secure DIR``, see :mod:`link.secure`): the relay runs with the ``link`` certificate over
+mutual TLS (endpoints ``tls/...``, default listen ``tls/127.0.0.1:7448``), its access control lets it receive
+only the sides' raw keys, send only their state keys and answer control queries only from the ``operator``
+identity (:func:`query_config` with ``secure=DIR``). It never holds the message key: it cannot forge or alter
+a side's signed frames, only delay or drop them.
+
 Exchange rate: Zenoh costs about 35-40 us of CPU per message sent or received on a 2-vCPU machine, so a relay
 forwarding 2 x 10 kHz does not fit there. The relay therefore steps at its own, lower rate (``--period-ms``,
 default 1 ms): delays are counted in relay ticks (rounded to whole periods), and what arrives within one
@@ -23,17 +29,19 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import math
 import signal
 import sys
 import threading
 import time
 
+from common.cliparse import ArgumentParser
 from common.config import ConfigError, apply_overrides, load_toml, merge, to_dict
 from link.model import Link, LinkParams
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(
+    p = ArgumentParser(
         prog="teleop-link",
         description="The emulated lossy, delayed link as a relay process between the master and the slave "
                     "(for machines with cores to spare, and for changing impairments while running). It applies "
@@ -51,6 +59,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--connect", metavar="ENDPOINT", action="append", default=[],
                    help="Zenoh endpoint to connect to, e.g. the slave's (repeatable)")
     p.add_argument("--zenoh-config", metavar="FILE", default="", help="a Zenoh JSON5 config file, loaded first")
+    p.add_argument("--secure", metavar="DIR", default=None,
+                   help="secure profile from 'teleop pki init DIR' (the link certificate; tls/ endpoints only, "
+                        "default listen tls/127.0.0.1:7448). See docs/security.md")
     p.add_argument("--period-ms", type=float, default=1.0, help="relay step period in ms (default 1)")
     p.add_argument("--exchange-every", type=int, default=None,
                    help="accepted for symmetry with the sides (the relay forwards whatever arrives)")
@@ -107,19 +118,25 @@ def _run(args) -> int:
     import zenoh
 
     from link.scenario import BilateralScenario
+    from link.secure import load as load_secure
     from link.transport import ZenohEndpointConfig, build_zenoh_config, keys
 
     sc = BilateralScenario()
     if args.scenario:
         sc = merge(sc, load_toml(args.scenario))
     sc = apply_overrides(sc, args.overrides)
-    if not (args.period_ms > 0):
-        raise ConfigError(f"--period-ms: must be > 0, got {args.period_ms}")
+    if not (args.period_ms > 0 and math.isfinite(args.period_ms)):
+        raise ConfigError(f"--period-ms: must be a positive number of ms, got {args.period_ms}")
+    if args.duration_s is not None and not (args.duration_s > 0 and math.isfinite(args.duration_s)):
+        raise ConfigError(f"--duration-s: must be a positive number of seconds, got {args.duration_s!r}")
+    if args.exchange_every is not None and args.exchange_every < 1:
+        raise ConfigError(f"--exchange-every: must be >= 1, got {args.exchange_every}")
     period = args.period_ms * 1e-3
     relay = Relay(sc.to_slave, sc.to_master, period, sc.seed if args.seed is None else args.seed)
-    listen = tuple(args.listen) or ("tcp/127.0.0.1:7448",)
+    listen = tuple(args.listen) or (("tls" if args.secure else "tcp") + "/127.0.0.1:7448",)
+    secure_extra, _ = load_secure(args.secure, "link", args.session, listen, tuple(args.connect))
     zconf, warnings = build_zenoh_config(ZenohEndpointConfig(listen=listen, connect=tuple(args.connect),
-                                                             config_file=args.zenoh_config))
+                                                             config_file=args.zenoh_config), secure_extra)
     for w in warnings:
         print(f"teleop-link: warning: {w}", file=sys.stderr)
     k = keys(args.session)
@@ -157,8 +174,8 @@ def _run(args) -> int:
     stop = threading.Event()
     signal.signal(signal.SIGINT, lambda *a: stop.set())
     signal.signal(signal.SIGTERM, lambda *a: stop.set())
-    print(f"teleop-link: relaying session {args.session!r} every {args.period_ms:g} ms; control queries on "
-          f"{cfg_key}", flush=True)
+    print(f"teleop-link: relaying session {args.session!r} every {args.period_ms:g} ms"
+          f"{' (secure)' if args.secure else ''}; control queries on {cfg_key}", flush=True)
     t0 = time.monotonic()
     tick = 0
     next_t = t0
@@ -190,13 +207,19 @@ def _run(args) -> int:
     return 0
 
 
-def query_config(session_name: str, connect: tuple[str, ...], change: dict | None = None, timeout_s: float = 5.0):
-    """Read (``change`` None) or set the relay's link parameters; returns the relay's JSON reply as a dict."""
+def query_config(session_name: str, connect: tuple[str, ...], change: dict | None = None, timeout_s: float = 5.0,
+                 secure: str | None = None):
+    """Read (``change`` None) or set the relay's link parameters; returns the relay's JSON reply as a dict.
+
+    ``secure``: the secure directory; the query then goes over mutual TLS as the ``operator`` identity (the
+    only one the relay answers), and ``connect`` must list ``tls/`` endpoints."""
     import zenoh
 
+    from link.secure import load as load_secure
     from link.transport import ZenohEndpointConfig, build_zenoh_config
 
-    zconf, _ = build_zenoh_config(ZenohEndpointConfig(listen=(), connect=tuple(connect)))
+    secure_extra, _ = load_secure(secure, "operator", session_name, (), tuple(connect))
+    zconf, _ = build_zenoh_config(ZenohEndpointConfig(listen=(), connect=tuple(connect)), secure_extra)
     s = zenoh.open(zconf)
     try:
         time.sleep(0.3)  # let the session connect

@@ -57,6 +57,19 @@ class MasterSide:
         """True force of the master on its environment (the hand), N·m: the operator feels its opposite."""
         return -self.hand_force_on_device(t)
 
+    def place_at(self, tick: int) -> None:
+        """Put the simulated device where the operator's hand holds it at ``tick``, at rest relative to it.
+
+        A process that starts (or restarts) mid-run would otherwise begin with its simulated device at 0,
+        away from the hand: the first ticks would then render the hand's spring as a large force and command
+        the slave from 0. A real master device is wherever the operator's hand has it, so the simulation
+        starts there, with the encoder and observer seeded at that position (no derivative kick)."""
+        xh, vh = evaluate(self.p.hand.intent, tick * self.dt)
+        self.state.x, self.state.v = float(xh), float(vh)
+        self.x_meas = self.encoder.read(self.state.x)
+        self.obs_state = ObserverState(self.x_meas)
+        self.f_hat = 0.0
+
     def hold_step(self, tick: int) -> None:
         """A tick the loop missed (overrun): the plant moves on with the held current, as hardware would, and
         the encoder and observer keep sampling so the observer's differences stay one tick wide."""

@@ -15,6 +15,15 @@ Two slave devices (``SlaveParams.plant_kind``):
   effectively was after the amplifier's clamp) for its anti-windup. The laws invert the nominal plant
   (``m_p``, ``T_em``). The master stays an RE-40, so the scalings carry units: alpha [m/rad], beta [N·m/N].
 
+Reference limits (``SlaveParams.workspace_min_rad/_max_rad, velocity_limit_rad_s`` for the RE-40,
+``pea_workspace_min_m/_max_m, pea_velocity_limit_m_s`` for the PEA; unset = none): whatever the master sends,
+the position reference the slave's law tracks, ``r = alpha x_m``, goes through :func:`limit_reference` first:
+clamped into the workspace, and moving *away from the slave* by at most ``velocity_limit * dt`` per tick (it
+may move back toward the slave's measured position at once, so a hold or a retreat is never slowed). The
+limited reference is handed to the law as ``x_m = r / alpha``; when no limit binds, ``x_m`` is passed on
+unchanged (bit for bit). The slave itself then stays within the workspace up to its tracking overshoot, and
+its speed near the velocity limit (tests/link/test_limits.py states and checks the bounds).
+
 PEA gains (copied from ``experiments/pea_presets.py`` and ``experiments/ch4.py``, which are tuned on the same
 plant, sensors and 1e-4 s period; see their docstrings for the loop-gain arithmetic): the SMPC (3.19)
 ``C = 1.5e5 1/s, D = 1e5 1/s, lambda = 1``, derivative low-pass 3000 rad/s, used by (a) and inside the SMHC of
@@ -39,6 +48,23 @@ from common.sensors import Encoder, NoisySensor
 from common.sides import (PEA_MRC, PEA_PC, PEA_WALL_STIFFNESS, PLANT_KINDS, SlaveParams,  # noqa: F401
                           pea_hybrid, pea_slave)
 from common.smc import SMMRC
+
+def limit_reference(target: float, prev: float, x_meas: float, lo: float, hi: float, max_step: float) -> float:
+    """The position reference the slave tracks this tick (slave units), from the one asked for.
+
+    ``target`` is clamped into ``[lo, hi]``; then, relative to last tick's reference ``prev``, it may move at
+    most ``max_step`` (velocity limit x dt), except that any reference between ``prev`` and the slave's
+    measured position ``x_meas`` is taken at once (retreating toward the slave never demands speed). Returns
+    ``target`` itself (the same float) when no limit binds. Pure; ``target`` is finite (decoded messages are).
+    """
+    r = lo if target < lo else (hi if target > hi else target)
+    d = r - prev
+    if -max_step <= d <= max_step:
+        return r
+    if prev <= r <= x_meas or x_meas <= r <= prev:
+        return r
+    return prev + max_step if d > 0.0 else prev - max_step
+
 
 def _mix_seed(run_seed: int, sensor_seed: int) -> int:
     return int(np.random.SeedSequence([int(run_seed), int(sensor_seed)]).generate_state(1)[0])
@@ -91,6 +117,24 @@ class SlaveSide:
         self.alpha = alpha
         self.force_limit = p.force_limit
         self.seq = 0
+        lo, hi, v_max = p.reference_limits()
+        self.ref_lo, self.ref_hi, self.ref_step = lo, hi, v_max * dt_s
+        self.ref_limited = (lo, hi, v_max) != (float("-inf"), float("inf"), float("inf"))
+        self.ref_prev: float | None = None   # the reference tracked last tick (slave units)
+        self.reference_limited_ticks = 0     # ticks on which a workspace or velocity limit changed it
+
+    def _limited_peer_position(self, xm: float, x_meas: float) -> float:
+        """The master position handed to the law: ``xm`` itself, or the limited reference / alpha."""
+        if not self.ref_limited or self.alpha == 0.0:
+            return xm
+        r = self.alpha * xm
+        prev = self.ref_prev if self.ref_prev is not None else x_meas
+        r_lim = limit_reference(r, prev, x_meas, self.ref_lo, self.ref_hi, self.ref_step)
+        self.ref_prev = r_lim
+        if r_lim == r:
+            return xm
+        self.reference_limited_ticks += 1
+        return r_lim / self.alpha
 
     def true_force(self, t: float) -> float:
         """True force on the environment (what the metrics use)."""
@@ -119,7 +163,7 @@ class SlaveSide:
         t = tick * self.dt
         x_meas = self.encoder.read(self.state.x)
         f_hat = self.observer.step(self.obs_state, x_meas, self.u)
-        xm = peer.position if peer is not None else 0.0
+        xm = self._limited_peer_position(peer.position if peer is not None else 0.0, x_meas)
         if self.arch == "a":
             u = self.law.step(self.law_state, x_meas, xm)
             mode = 0
@@ -149,7 +193,7 @@ class SlaveSide:
         u_in_prev = self.u_in
         if self.mrc is not None:
             self.u_mr = self.mrc.step(self.mrc_state, u_in_prev, x_meas, f_meas)
-        xm = peer.position if peer is not None else 0.0
+        xm = self._limited_peer_position(peer.position if peer is not None else 0.0, x_meas)
         if self.arch == "a":
             u_in = self.law.step(self.law_state, x_meas, xm, u_in_prev)
             mode = 0

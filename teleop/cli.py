@@ -26,6 +26,7 @@ import sys
 import textwrap
 from typing import Callable, Sequence
 
+from common.cliparse import ArgumentParser
 from common.params import ConfigError
 
 #: The experiment run by ``teleop demo`` (until the demo starts the distributed processes).
@@ -254,7 +255,7 @@ def _add_scenario(sub: argparse._SubParsersAction) -> None:
 def _cmd_demo(args: argparse.Namespace) -> int:
     from teleop.demo import run_demo
     return run_demo(out=args.out, scenario=args.scenario, overrides=args.overrides, duration_s=args.duration_s,
-                    rerun=args.rerun)
+                    rerun=args.rerun, secure=args.secure)
 
 
 def _add_demo(sub: argparse._SubParsersAction) -> None:
@@ -278,6 +279,10 @@ def _add_demo(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--rerun", default=None, metavar="MODE",
                    help="spawn | save | off for both processes. Default: spawn when a display and the viewer "
                         "exist, else save")
+    p.add_argument("--secure", metavar="DIR", default=None,
+                   help="run both processes with the secure profile made by 'teleop pki init DIR' (mutual TLS, "
+                        "access control by certificate name, signed messages; see docs/security.md). "
+                        "Default: off")
     p.set_defaults(func=_cmd_demo)
 
 
@@ -441,6 +446,9 @@ COMMANDS: list[Callable[[argparse._SubParsersAction], None]] = [_add_experiment,
 #: Modules that add one top-level command each with ``add_command(subparsers)`` (after COMMANDS, in order).
 #: One module per line.
 COMMAND_MODULES: list[str] = [
+    "teleop.estop",
+    "teleop.pki",
+    "experiments.faults",
 ]
 
 
@@ -450,7 +458,7 @@ def _add_module_commands(sub) -> None:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
+    parser = ArgumentParser(
         prog=PROG,
         description="Bilateral teleoperation with discrete-time sliding-mode control: run the thesis "
                     "experiments and inspect their scenarios.",

@@ -7,23 +7,34 @@ summary of both sides and ``run folder: PATH``.
 
 The two processes share a start instant on CLOCK_MONOTONIC, so their ticks line up and the bilateral metrics
 can be computed from both sides' records after the run (``PATH/metrics.json``).
+
+Emergency stop from the demo's terminal: when stdin is a terminal, ``e`` stops both sides at once (the slave
+holds, the master fades its force out; :mod:`link.estop`) and ``c`` clears the stop (both ramp back in); each
+key press is sent as ``teleop estop`` would send it and acknowledged on the terminal. When stdin is not a
+terminal (a pipe, /dev/null, CI) no key is read and nothing waits for one. Both sides' ``summary.json`` list the
+stop and clear events (``estop.events``: tick, kind, source, latency) and the summary printed at the end
+repeats them.
 """
 
 from __future__ import annotations
 
 import json
+import math
 import os
 import shutil
 import signal
 import socket
 import subprocess
 import sys
+import threading
 import time
 import uuid
 from importlib import resources
 from pathlib import Path
 
 import numpy as np
+
+from common.params import ConfigError
 
 
 def default_scenario_path() -> Path:
@@ -41,12 +52,27 @@ def _viewer_available() -> bool:
 
 
 def run_demo(out: Path | None = None, scenario: str | None = None, overrides=(), duration_s: float | None = None,
-             rerun: str | None = None, extra_args=(), timeout_s: float = 150.0, quiet: bool = False) -> int:
+             rerun: str | None = None, extra_args=(), timeout_s: float = 150.0, quiet: bool = False,
+             secure: str | None = None) -> int:
+    if secure:      # the secure profile (docs/security.md): check it for both roles before starting anything
+        from link.secure import load_profile
+        for r in ("slave", "master"):
+            load_profile(secure, r)
+        extra_args = ["--secure", str(secure), *extra_args]
+    # check every input before anything is created or started (one clear error, exit 2 from the CLI)
+    from link.process import load_scenario
+    from link.scenario import BilateralScenario
+    scenario = scenario or str(default_scenario_path())
+    sc = load_scenario(BilateralScenario, scenario, overrides)
+    if duration_s is not None and not (duration_s > 0 and math.isfinite(duration_s)):
+        raise ConfigError(f"--duration-s: must be a positive number of seconds, got {duration_s!r}")
+    if rerun is not None and rerun not in ("spawn", "save", "off"):
+        raise ConfigError(f"--rerun: expected spawn, save or off, got {rerun!r}")
+    del sc
     out = Path(out or f"runs/demo-{time.strftime('%Y%m%d-%H%M%S')}")
     out.mkdir(parents=True, exist_ok=True)
-    scenario = scenario or str(default_scenario_path())
     port = _free_port()
-    endpoint = f"tcp/127.0.0.1:{port}"
+    endpoint = f"{'tls' if secure else 'tcp'}/127.0.0.1:{port}"
     rec_id = f"teleop-demo-{uuid.uuid4().hex[:8]}"
     session = f"demo{uuid.uuid4().hex[:8]}"
     start_at = time.monotonic() + 4.0      # both processes start tick 0 at this instant
@@ -72,17 +98,150 @@ def run_demo(out: Path | None = None, scenario: str | None = None, overrides=(),
     if not quiet:
         print(f"demo: slave pid {procs['slave'].pid} listening on {endpoint}, master pid {procs['master'].pid}; "
               f"running {duration_s or 'the scenario duration'} s (Ctrl-C stops both)", flush=True)
-    rc = _wait(procs, timeout_s)
+    keys = KeyControl.open(session, endpoint, secure, ready_at=start_at, quiet=quiet)
+    try:
+        rc = _wait(procs, timeout_s, keys.poll if keys is not None else time.sleep)
+    finally:
+        if keys is not None:
+            keys.close()
     for f in logs.values():
         f.close()
     return _report(out, procs, rc, quiet)
 
 
-def _wait(procs: dict, timeout_s: float) -> dict:
+class KeyControl:
+    """The demo's emergency-stop keys: ``e`` stops both sides, ``c`` clears. ``send(command) -> dict`` issues
+    one command (:meth:`link.estop.EstopSender.send`); it runs on a background thread so the demo's wait loop
+    never blocks on it. :meth:`open` returns None when stdin is not a terminal."""
+
+    KEYS = {"e": "stop", "E": "stop", "c": "clear", "C": "clear"}
+
+    def __init__(self, send, stdin=None, quiet: bool = False):
+        self._send = send
+        self._stdin = stdin
+        self._saved = None
+        self.quiet = quiet
+        self.threads: list[threading.Thread] = []
+        self.results: list[dict] = []
+        self._closers: list = []
+
+    @classmethod
+    def open(cls, session: str, endpoint: str, secure: str | None = None, ready_at: float | None = None,
+             stdin=None, quiet: bool = False) -> "KeyControl | None":
+        stdin = sys.stdin if stdin is None else stdin
+        try:
+            if not stdin.isatty():
+                return None
+        except (AttributeError, ValueError, OSError):
+            return None
+        holder: dict = {}
+
+        def opener():
+            from link.estop import EstopSender
+            if ready_at is not None:          # the slave listens by the shared start instant
+                time.sleep(max(0.0, ready_at - time.monotonic()))
+            try:
+                extra, key = None, None
+                if secure:
+                    from link.secure import load
+                    extra, key = load(secure, "operator", session, (), (endpoint,))
+                holder["sender"] = EstopSender(session, (endpoint,), key=key, extra_config=extra)
+            except Exception as e:            # reported on the first key press
+                holder["error"] = str(e)
+
+        t = threading.Thread(target=opener, daemon=True)
+        t.start()
+
+        def send(command_name: str) -> dict:
+            from link.estop import CLEAR, STOP
+            t.join()
+            if "sender" not in holder:
+                raise RuntimeError(f"no estop session: {holder.get('error', 'not opened')}")
+            return holder["sender"].send(STOP if command_name == "stop" else CLEAR, repeat_s=1.0, wait_s=2.0)
+
+        kc = cls(send, stdin, quiet)
+        kc._closers.append(lambda: (t.join(timeout=5), holder.get("sender") and holder["sender"].close()))
+        kc.single_keys()
+        if not quiet:
+            print("demo: press e for an emergency stop of both sides, c to clear it", flush=True)
+        return kc
+
+    def single_keys(self) -> None:
+        """Put the terminal in cbreak mode (each key press readable at once, no echo; Ctrl-C still interrupts);
+        :meth:`close` restores it."""
+        try:
+            import termios
+            import tty
+            fd = self._stdin.fileno()
+            self._saved = (fd, termios.tcgetattr(fd))
+            tty.setcbreak(fd)
+        except Exception:
+            self._saved = None
+
+    def handle(self, ch: str) -> str | None:
+        """One key: start sending its command (if it has one) and return the command's name."""
+        what = self.KEYS.get(ch)
+        if what is None:
+            return None
+
+        def run():
+            try:
+                res = self._send(what)
+                self.results.append(res)
+                msg = (f"acknowledged after {res['ack_ms']:.1f} ms" if res.get("acknowledged")
+                       else "NOT acknowledged by either side")
+            except Exception as e:
+                msg = f"failed: {e}"
+                self.results.append({"command": what, "error": str(e)})
+            if not self.quiet:
+                print(f"demo: emergency {what} {msg}", flush=True)
+
+        th = threading.Thread(target=run, daemon=True)
+        th.start()
+        self.threads.append(th)
+        return what
+
+    def poll(self, timeout_s: float) -> None:
+        """Wait up to ``timeout_s`` for a key press and handle it (the demo's wait loop calls this)."""
+        import select
+        try:
+            ready, _, _ = select.select([self._stdin], [], [], timeout_s)
+        except (OSError, ValueError):
+            time.sleep(timeout_s)
+            return
+        if ready:
+            try:
+                ch = os.read(self._stdin.fileno(), 1).decode(errors="replace")
+            except OSError:
+                return
+            if ch:
+                self.handle(ch)
+            else:                             # end of input: stop reading keys
+                time.sleep(timeout_s)
+
+    def close(self) -> None:
+        for th in self.threads:
+            th.join(timeout=5)
+        if self._saved is not None:
+            import termios
+            fd, attrs = self._saved
+            try:
+                termios.tcsetattr(fd, termios.TCSADRAIN, attrs)
+            except Exception:
+                pass
+            self._saved = None
+        for c in self._closers:
+            try:
+                c()
+            except Exception:
+                pass
+
+
+def _wait(procs: dict, timeout_s: float, pause=time.sleep) -> dict:
     end = time.monotonic() + timeout_s
     try:
         while time.monotonic() < end and any(p.poll() is None for p in procs.values()):
-            time.sleep(0.1)
+            pause(0.1)
     except KeyboardInterrupt:
         for p in procs.values():
             if p.poll() is None:
@@ -163,6 +322,13 @@ def _report(out: Path, procs: dict, rc: dict, quiet: bool) -> int:
             age = ((sums.get(role) or {}).get("one_way_age_ms") or {})
             if age.get("p50") is not None:
                 print(f"{role} one-way age of received data: p50 {age['p50']:.2f} ms, p99 {age['p99']:.2f} ms")
+        for role in ("master", "slave"):
+            events = (((sums.get(role) or {}).get("estop") or {}).get("events")) or []
+            if events:
+                print(f"{role} emergency stop: " + ", ".join(
+                    f"{e['kind']} at tick {e['tick']} ({e['source']}"
+                    + (f", {e['latency_ms']:.2f} ms after the command" if e.get("latency_ms") is not None else "")
+                    + ")" for e in events))
         if metrics and "error" not in metrics:
             print(f"bilateral (true signals, both sides aligned by tick): RMS position error "
                   f"{metrics['rms_position_error'] * 1e3:.2f} mrad, RMS force error {metrics['rms_force_error'] * 1e3:.2f}"

@@ -6,6 +6,8 @@
 - ``recorder``: ``Recorder`` (preallocated, allocation-free per-tick buffer) and ``RerunSink`` (batched
   ``send_columns`` to a viewer or an .rrd file; never raises into the control loop) and ``TelemetryProcess``
   (the same ``record`` API over a shared-memory ring that a child process sends to Rerun).
+- ``ticklog``: the per-process tick log (checksummed chunks; ``read_log``, ``TickLogTail``,
+  ``python -m common.runtime.ticklog``).
 
 ``recorder`` imports rerun lazily (inside ``RerunSink``), so importing this package stays cheap.
 """

@@ -19,6 +19,15 @@ Where to send from: a ``send`` of 0.25 s (2500 rows x 12 channels) costs millise
 thread it skips those ticks; from another thread of the same process it competes for the GIL. ``TelemetryProcess``
 takes it out of the process: the loop writes rows into a shared-memory ring (same ``record`` API and cost as
 ``Recorder``) and a child process (SCHED_OTHER, niced) drains the ring into a ``RerunSink`` every ``interval_s``.
+
+The same child appends every row to the side's tick log (``log_path``; ``common.runtime.ticklog``) before it
+sends to Rerun, so nothing is written to disk from the loop's process either: a 2500-row chunk is ~260 kB, one
+``write`` (measured ~0.3-1 ms with its checksum, tens of periods if the loop did it). What the loop pays per tick
+is the ``record`` call alone. The child outlives its parent: when the parent dies (even by SIGKILL) it sees its
+parent id change, drains what is left in the ring into the log and exits, so a killed side's log ends at its last
+recorded tick; if the child itself is killed too, the log ends at its last chunk (at most ``interval_s`` plus one
+write earlier). It ignores SIGINT and SIGTERM (a Ctrl-C reaches the whole process group; the parent, which
+handles them, closes the child after its own safe-state tail, and the child would otherwise lose that tail).
 """
 
 from __future__ import annotations
@@ -327,8 +336,8 @@ class RerunSink:
 
 # -- telemetry in a separate process ------------------------------------------------------------------------
 
-_HDR_WORDS = 8  # int64: write index, read index, stop flag, rows sent, send errors, child state, spare x2
-_W, _R, _STOP, _SENT, _ERR, _STATE = range(6)
+_HDR_WORDS = 8  # int64: write index, read index, stop flag, rows sent, send errors, child state, rows logged, log errors
+_W, _R, _STOP, _SENT, _ERR, _STATE, _LOGGED, _LOGERR = range(8)
 
 
 def _ring_layout(n_channels: int) -> tuple[int, np.dtype]:
@@ -350,6 +359,13 @@ class TelemetryProcess:
     x86-64's ordered stores (the row is written before the index that publishes it).
     The constructor waits up to ``ready_timeout_s`` for the child's sink (0: do not wait; see ``wait_ready``).
     ``close()`` lets the child drain and flush, then frees the ring; ``stats()`` reports rows sent and errors.
+
+    ``log_path``: also append every row to this tick log (created here, so a bad path fails at once with
+    ``OSError``; header ``meta`` = ``log_meta``). The child releases ring slots only once their rows are in the log;
+    if the child died, ``close()`` appends what is still in the ring itself (rows whose tick is above the log's
+    last one: ticks must increase), cutting off a torn tail first. ``stats()`` then adds ``logged`` (rows in the
+    log), ``log_errors`` (failed writes) and ``salvaged`` (rows the parent appended). ``sink`` may be
+    ``mode="off"``: the child then only logs (and never imports rerun).
     """
 
     def __init__(
@@ -361,6 +377,8 @@ class TelemetryProcess:
         interval_s: float = 0.25,
         blueprint: bool = False,
         ready_timeout_s: float = 30.0,
+        log_path: str | os.PathLike | None = None,
+        log_meta: Mapping | None = None,
         **sink: object,
     ) -> None:
         from multiprocessing import shared_memory
@@ -381,7 +399,13 @@ class TelemetryProcess:
         self._hdr[:] = 0
         self._base = 8 * _HDR_WORDS
         self._w = 0
-        cfg = {
+        self.log_path = None if log_path is None else str(log_path)
+        self._salvaged = 0
+        if self.log_path is not None:
+            from common.runtime.ticklog import TickLogWriter
+
+            TickLogWriter.create(self.log_path, self.channels, dt_s=float(dt_s), meta=log_meta).close(fsync=False)
+        cfg = {"log": self.log_path,
             "shm": self._shm.name, "channels": list(self.channels), "capacity": self.capacity, "dt_s": float(dt_s),
             "interval_s": float(interval_s), "blueprint": bool(blueprint), "sink": sink, "parent": os.getpid(),
         }
@@ -433,9 +457,38 @@ class TelemetryProcess:
 
     def stats(self) -> dict:
         hdr = self._hdr
-        return {"recorded": self._w, "sent": int(hdr[_SENT]) if hdr is not None else -1,
-                "errors": int(hdr[_ERR]) if hdr is not None else -1, "dropped": self.dropped,
-                "alive": self.alive}
+        out = {"recorded": self._w, "sent": int(hdr[_SENT]) if hdr is not None else -1,
+               "errors": int(hdr[_ERR]) if hdr is not None else -1, "dropped": self.dropped,
+               "alive": self.alive}
+        if self.log_path is not None:
+            out.update({"logged": (int(hdr[_LOGGED]) if hdr is not None else -1) + self._salvaged,
+                        "log_errors": int(hdr[_LOGERR]) if hdr is not None else -1, "salvaged": self._salvaged})
+        return out
+
+    def _salvage(self) -> None:
+        """After the child is gone: append the rows it had not logged (still in the ring) to the log."""
+        from common.runtime.ticklog import TickLogError, TickLogWriter, open_log
+
+        w, r = self._w, int(self._hdr[_R])
+        if w <= r:
+            return
+        _, dtype = _ring_layout(len(self.channels))
+        ring = np.ndarray((self.capacity,), dtype=dtype, buffer=self._shm.buf, offset=self._base)
+        idx = np.arange(r, w) % self.capacity
+        rows = ring[idx]
+        del ring
+        try:
+            log = open_log(self.log_path)
+            if log.n_rows:
+                rows = rows[rows["tick"] > log.rows["tick"][-1]]   # the child may have written them already
+            writer = TickLogWriter.append_to(self.log_path)
+            try:
+                self._salvaged += writer.write_rows(rows)
+            finally:
+                writer.close()
+            self.warnings.append(f"telemetry child left {w - r} rows unlogged; appended {len(rows)} to the log")
+        except (OSError, TickLogError) as exc:
+            self.warnings.append(f"could not append the child's unlogged rows to {self.log_path}: {exc}")
 
     def close(self) -> dict:
         """Ask the child to drain, flush and exit (bounded wait, then terminate); free the ring. Idempotent."""
@@ -450,6 +503,8 @@ class TelemetryProcess:
             self._proc.wait(timeout=5)
         if self._proc.returncode != 0:
             self.warnings.append(f"telemetry child exited with {self._proc.returncode}")
+        if self.log_path is not None:
+            self._salvage()
         final = self.stats()
         final["alive"] = False
         self._proc = None
@@ -474,7 +529,11 @@ def _telemetry_main() -> None:
     """Child side of ``TelemetryProcess`` (argv[1]: JSON config)."""
     from multiprocessing import resource_tracker, shared_memory
 
+    import signal
+
     cfg = json.loads(sys.argv[1])
+    for sig in (signal.SIGINT, signal.SIGTERM):  # the parent ends this process (close, or its own death)
+        signal.signal(sig, signal.SIG_IGN)
     try:
         os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
     except (AttributeError, OSError):
@@ -492,6 +551,11 @@ def _telemetry_main() -> None:
     row_bytes, dtype = _ring_layout(len(channels))
     hdr = np.ndarray((_HDR_WORDS,), dtype=np.int64, buffer=shm.buf)
     rows = np.ndarray((cap,), dtype=dtype, buffer=shm.buf, offset=8 * _HDR_WORDS)
+    log = None
+    if cfg.get("log"):
+        from common.runtime.ticklog import TickLogWriter
+
+        log = TickLogWriter.append_to(cfg["log"])
     sink = RerunSink(**cfg["sink"])
     if cfg["blueprint"]:
         sink.send_blueprint()
@@ -505,7 +569,13 @@ def _telemetry_main() -> None:
             if w > r:
                 i0, n = r % cap, w - r
                 chunk = rows[i0:i0 + n].copy() if i0 + n <= cap else np.concatenate((rows[i0:], rows[:(i0 + n) - cap]))
-                hdr[_R] = w  # the rows are copied: the producer may reuse their slots
+                if log is not None:
+                    try:
+                        log.write_rows(chunk)
+                        hdr[_LOGGED] += n
+                    except OSError:
+                        hdr[_LOGERR] += 1
+                hdr[_R] = w  # the rows are copied (and logged): the producer may reuse their slots
                 batch = {name: chunk[f"c{j}"] for j, name in enumerate(channels)}
                 sink.send(batch, chunk["tick"], dt_s)
                 hdr[_SENT] += n
@@ -518,6 +588,11 @@ def _telemetry_main() -> None:
             while not hdr[_STOP] and time.monotonic() < wake:  # sleep in slices so close() is prompt
                 time.sleep(min(0.05, interval))
     finally:
+        if log is not None:
+            try:
+                log.close(fsync=True)
+            except OSError:
+                hdr[_LOGERR] += 1
         sink.close()
         hdr[_ERR] = sink.errors
         hdr[_STATE] = 2

@@ -146,6 +146,37 @@ def test_array_of_tables_read_into_tuple():
         from_dict(Scenario, {"faults": 3})
 
 
+@dataclasses.dataclass(frozen=True)
+class _ProcessFault(Fault):
+    """A subclass element type that widens an inherited field's choices and adds a cross-field check."""
+
+    kind: str = param("drop", choices=("drop", "delay", "kill"), help="fault kind")
+    target: str = param("any", choices=("any", "slave"), help="what is killed")
+
+    def check(self) -> None:
+        if self.kind != "kill" and self.target != "any":
+            raise ConfigError(f"{type(self).__name__}.target: only a kill has a target")
+
+
+@dataclasses.dataclass(frozen=True)
+class _ProcScenario(Params):
+    faults: tuple[_ProcessFault, ...] = param((), help="fault schedule")
+
+
+def test_array_of_subclassed_tables_checks_and_names_the_element(tmp_path):
+    path = tmp_path / "f.toml"
+    path.write_text('[[faults]]\nkind = "kill"\ntarget = "slave"\n\n[[faults]]\nt_s = 2.5\n')
+    s = from_dict(_ProcScenario, load_toml(path))
+    assert s.faults == (_ProcessFault(kind="kill", target="slave"), _ProcessFault(t_s=2.5))
+    assert from_dict(_ProcScenario, tomllib.loads(dump_toml(to_dict(s)))) == s
+    with pytest.raises(ConfigError, match=r"^faults\[1\]\.target: only a kill has a target$"):
+        from_dict(_ProcScenario, {"faults": [{"kind": "kill"}, {"kind": "drop", "target": "slave"}]})
+    with pytest.raises(ConfigError, match=r"^faults\[0\]\.kind: 'boom' is not one of drop, delay, kill$"):
+        from_dict(_ProcScenario, {"faults": [{"kind": "boom"}]})
+    with pytest.raises(ConfigError, match=r"faults\[0\]\.target: only a kill"):
+        apply_overrides(_ProcScenario(faults=(_ProcessFault(),)), ['faults[0].target="slave"'])
+
+
 def test_cross_field_check_error_passes_through():
     with pytest.raises(ConfigError, match="needs enabled = true"):
         from_dict(Scenario, {"mode": "force", "enabled": False})

@@ -6,6 +6,7 @@ code under test), with a tolerance of Z standard errors of the estimator.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import pytest
@@ -561,3 +562,136 @@ def test_conservation_and_ordering(delay_ms, jitter_ms, dist, reorder, loss, dup
     assert not any(100 <= m[0] < 150 for m in out)
     if not reorder:
         assert out == sorted(out)
+
+
+# ---- fault timeline (LinkParams.faults) --------------------------------------------------------------------
+
+from link.model import LinkFault  # noqa: E402
+
+MS = 1e-3  # 1 ms ticks: a tick is a millisecond, a second is 1000 ticks
+
+
+def _sent_and_released(params, n, seed=0):
+    """Send message ``k`` at each tick ``k < n``; return {message: [release ticks]} once the queue drains."""
+    link, out = run_link(params, n, seed)
+    got: dict[int, list[int]] = {}
+    for tick, m in out:
+        got.setdefault(m, []).append(tick)
+    return link, got
+
+
+def test_outage_fault_is_the_outage_window():
+    base = dict(dt_s=MS, delay_ms=5.0, loss_prob=0.1)
+    a = run_link(LinkParams(**base, outages=((1.0, 0.5),)), 3000, seed=4)[1]
+    b = run_link(LinkParams(**base, faults=(LinkFault(kind="outage", at_s=1.0, duration_s=0.5),)), 3000, seed=4)[1]
+    assert a == b
+    assert not any(1000 <= m < 1500 for _, m in b) and any(m < 1000 for _, m in b)
+
+
+def test_delay_fault_adds_its_delay_inside_the_window_only_and_keeps_order():
+    p = LinkParams(dt_s=MS, delay_ms=5.0, faults=(LinkFault(kind="delay", at_s=1.0, duration_s=0.5, delay_ms=300.0),))
+    link, got = _sent_and_released(p, 3000)
+    assert sorted(got) == list(range(3000))                  # nothing lost, nothing duplicated
+    for m, (r,) in got.items():
+        if m < 1000:
+            assert r == m + 1 + 5
+        elif m < 1500:
+            assert r == m + 1 + 305
+        else:
+            # after the window a FIFO link queues behind what is still in flight, then runs at the base delay
+            assert r == max(m + 1 + 5, 1499 + 1 + 305)
+    assert [r for _, (r,) in sorted(got.items())] == sorted(r for (r,) in got.values())
+    assert link.delay_ticks == 5
+
+
+def test_jitter_fault_reorders_only_inside_its_window():
+    p = LinkParams(dt_s=MS, delay_ms=2.0,
+                   faults=(LinkFault(kind="jitter", at_s=1.0, duration_s=1.0, jitter_ms=20.0),))
+    _, got = _sent_and_released(p, 3000, seed=3)
+    inside = [m for m in got if 1000 <= m < 2000]
+    assert len(inside) == 1000
+    assert all(got[m] == [m + 3] for m in got if m < 1000)
+    overtaken = sum(1 for m in inside if got[m][0] > got[m + 1][0])
+    assert overtaken > 100                                   # uniform 0-20 ticks of jitter: most pairs cross
+    extra = [got[m][0] - (m + 3) for m in inside]
+    assert min(extra) >= 0 and max(extra) <= 20
+    assert abs(sum(extra) / len(extra) - 10.0) < Z * math.sqrt(20 * 22 / 12 / len(extra))   # uniform on 0..20
+    assert all(got[m] == [m + 3] for m in got if m >= 2025)   # base rule again once the window's messages drained
+
+
+def test_duplicate_fault_rate_inside_the_window_and_none_outside():
+    n_win, q = 4000, 0.5
+    p = LinkParams(dt_s=MS, faults=(LinkFault(kind="duplicate", at_s=1.0, duration_s=n_win * MS, duplicate_prob=q),))
+    link, got = _sent_and_released(p, 1000 + n_win + 1000, seed=9)
+    dups = [m for m, r in got.items() if len(r) == 2]
+    assert all(1000 <= m < 1000 + n_win for m in dups)
+    assert abs(len(dups) / n_win - q) < Z * math.sqrt(q * (1 - q) / n_win)
+    assert link.duplicated == len(dups)
+
+
+def test_burst_loss_fault_mean_loss_and_burst_length_inside_the_window_only():
+    loss, burst, n_win = 0.5, 10.0, 20000
+    p = LinkParams(dt_s=MS, faults=(LinkFault(kind="burst_loss", at_s=1.0, duration_s=n_win * MS, loss_prob=loss,
+                                              burst_len=burst),))
+    bits = loss_pattern(p, 1000 + n_win + 1000, seed=11)
+    assert not any(bits[:1000]) and not any(bits[1000 + n_win:])
+    win = bits[1000:1000 + n_win]
+    # the loss indicator of a two-state chain: Var(mean) = pi (1 - pi) / n (1 + lam) / (1 - lam), lam = 1 - p - r
+    r = 1.0 / burst
+    pgb = r * loss / (1 - loss)
+    lam = 1.0 - pgb - r
+    se = math.sqrt(loss * (1 - loss) / n_win * (1 + lam) / (1 - lam))
+    assert abs(sum(win) / n_win - loss) < Z * se
+    runs = runs_of_ones(win)
+    se_run = math.sqrt(1 - r) / r / math.sqrt(len(runs))     # geometric run lengths
+    assert abs(sum(runs) / len(runs) - burst) < Z * se_run
+
+
+def test_overlapping_faults_combine_and_at_tick_gives_the_parameters_in_force():
+    p = LinkParams(dt_s=MS, delay_ms=10.0, faults=(
+        LinkFault(kind="delay", at_s=1.0, duration_s=2.0, delay_ms=100.0),
+        LinkFault(kind="delay", at_s=2.0, duration_s=2.0, delay_ms=50.0),
+        LinkFault(kind="duplicate", at_s=2.5, duration_s=0.1, duplicate_prob=0.25)))
+    assert p.at_tick(999) is p
+    assert p.at_tick(1000).delay_ms == 110.0
+    assert p.at_tick(2000).delay_ms == 160.0 and p.at_tick(2000).duplicate_prob == 0.0
+    assert p.at_tick(2550).duplicate_prob == 0.25
+    assert p.at_tick(3000).delay_ms == 60.0
+    assert p.at_tick(4000) is p
+    assert p.fault_edges == (1000, 2000, 2500, 2600, 3000, 4000)
+
+
+def test_fault_timeline_is_reproducible_and_survives_a_run_time_parameter_change():
+    f = (LinkFault(kind="burst_loss", at_s=0.5, duration_s=1.0, loss_prob=0.3),
+         LinkFault(kind="jitter", at_s=0.8, duration_s=0.5, jitter_ms=5.0))
+    p = LinkParams(dt_s=MS, delay_ms=3.0, faults=f)
+    assert run_link(p, 2000, seed=5)[1] == run_link(p, 2000, seed=5)[1]
+    # a change made while the delay window is open: the new base parameters' window still applies
+    p1 = LinkParams(dt_s=MS, delay_ms=3.0, faults=(LinkFault(kind="delay", at_s=1.0, duration_s=1.0, delay_ms=50.0),))
+    link = Link(p1)
+    released = {}
+    for k in range(3000):
+        if k == 1500:
+            link.set_params(dataclasses.replace(p1, delay_ms=7.0))
+        for m in link.step([k], k):
+            released[m] = k
+    assert released[1400] == 1400 + 1 + 53
+    assert released[1600] == 1600 + 1 + 57
+    assert released[2500] == 2500 + 1 + 7
+
+
+@pytest.mark.parametrize("kw, fragment", [
+    (dict(kind="burst_loss"), "LinkFault.loss_prob: kind 'burst_loss' needs loss_prob > 0"),
+    (dict(kind="burst_loss", loss_prob=0.6), "LinkFault.loss_prob: must be <= 0.5"),
+    (dict(kind="delay", delay_ms=1500.0), "LinkFault.delay_ms: must be <= 1000.0 ms"),
+    (dict(kind="jitter"), "LinkFault.jitter_ms: kind 'jitter' needs jitter_ms > 0"),
+    (dict(kind="outage", delay_ms=5.0), "LinkFault.delay_ms: not used by kind 'outage'"),
+    (dict(kind="delay", delay_ms=5.0, reorder=False), "LinkFault.reorder: not used by kind 'delay'"),
+    (dict(kind="outage", duration_s=0.0), "LinkFault.duration_s: must be > 0.0 s"),
+    (dict(kind="outage", at_s=-1.0), "LinkFault.at_s: must be >= 0.0 s"),
+    (dict(kind="flood"), "LinkFault.kind: 'flood' is not one of"),
+])
+def test_link_fault_validation_names_the_field(kw, fragment):
+    with pytest.raises(ConfigError) as e:
+        LinkFault(**kw)
+    assert fragment in str(e.value)

@@ -333,9 +333,8 @@ RMS position error, RMS force error and peak slave force within 15 %).
 
 What is compared, and why (measured on a loaded 2-vCPU machine):
 
-* The same ticks. A process records only the ticks it woke for (a missed deadline integrates the held input
-  without a record), so the merged records hold ~50-60 % of the ticks. The lockstep run is evaluated on
-  exactly the ticks both processes recorded, from the first tick both sides are engaged (they start in the
+* The same ticks. Every tick has a record (a held tick too, ``timing/held`` = 1), so the merged records hold
+  every tick both sides ran. The lockstep run is evaluated on exactly the ticks both processes recorded, from the first tick both sides are engaged (they start in the
   safe state and ramp in over ``node.ramp_ms``; engagement comes ~35 ms after tick 0, long before the operator
   moves at 2 s, so this changes next to nothing but is excluded anyway).
 * The same delay. Each process applies the scenario's 20 ms inline and Zenoh adds its own latency: with the

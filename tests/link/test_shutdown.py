@@ -1,7 +1,11 @@
 """Shutdown on SIGINT/SIGTERM: the side enters its safe state, flushes its telemetry, writes its summary and
-records, and exits 0 (the process runner's contract)."""
+records, and exits 0 (the process runner's contract); its tick log holds one record for every tick it ran.
+
+SIGTERM goes to the process alone (``kill PID``); SIGINT to its whole process group, as a terminal's Ctrl-C does,
+so the telemetry child gets it too (it must ignore it and still log the shutdown's safe-state tail)."""
 
 import json
+import os
 import signal
 import subprocess
 import sys
@@ -10,6 +14,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+
+from common.runtime.ticklog import open_log
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import proc_helpers as ph  # noqa: E402
@@ -23,13 +29,17 @@ def test_signal_gives_safe_state_summary_and_exit_zero(tmp_path, sig):
     env = ph.child_env(tmp_path)
     slave = subprocess.Popen(ph.side_args("slave", tmp_path / "slave", session, listen=f"tcp/127.0.0.1:{port}",
                                           duration_s=30, start_at=start, rerun=f"save={tmp_path / 's.rrd'}"),
-                             env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+                             env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                             start_new_session=True)
     master = subprocess.Popen(ph.side_args("master", tmp_path / "master", session, connect=f"tcp/127.0.0.1:{port}",
                                            duration_s=30, start_at=start), env=env, stdout=subprocess.PIPE,
                               stderr=subprocess.STDOUT, text=True)
     try:
         time.sleep(3.0 + 2.5)                      # start instant plus 2.5 s of control
-        slave.send_signal(sig)
+        if sig == signal.SIGINT:
+            os.killpg(slave.pid, sig)              # Ctrl-C: the side and its children
+        else:
+            slave.send_signal(sig)
         out, _ = slave.communicate(timeout=30)
         assert slave.returncode == 0, out
     finally:
@@ -46,6 +56,14 @@ def test_signal_gives_safe_state_summary_and_exit_zero(tmp_path, sig):
     rec = dict(np.load(tmp_path / "slave" / "records.npz"))
     assert rec["link/safe"][-1] == 1.0                     # its last recorded ticks are in the safe state
     assert rec["link/safe"][len(rec["link/safe"]) // 2] == 0.0   # and it had been engaged before
+    # every tick it ran has its record, in order, none twice, the held ones and the safe-state tail included
+    log = open_log(tmp_path / "slave" / "slave.ticklog")
+    t = log.rows["tick"]
+    assert s["ticks_run"] == s["ticks_logged"] == log.n_rows == len(rec["tick"]) > 2.0 / 1e-4
+    assert np.array_equal(t, np.arange(s["first_tick"], s["end_tick"])) and np.array_equal(rec["tick"], t)
+    assert log.torn_bytes == 0 and s["recorder_dropped"] == 0
+    assert int(rec["timing/held"].sum()) == s["ticks_held"]
+    assert np.all(rec["link/safe"][-200:] == 1.0)                 # the 20 ms tail is in the log
     assert (tmp_path / "s.rrd").stat().st_size > 0
     v = subprocess.run([str(Path(sys.executable).with_name("rerun")), "rrd", "verify", str(tmp_path / "s.rrd")],
                        capture_output=True, text=True, env=env, timeout=60)

@@ -68,3 +68,42 @@ def test_no_process_left_behind(demo):
     pids = [json.loads((out / r / "summary.json").read_text())["pid"] for r in ("master", "slave")]
     for pid in pids:
         assert not Path(f"/proc/{pid}").exists()
+
+
+# ------------------------------------------------------------------------------ emergency-stop keys
+def test_estop_keys_are_off_when_stdin_is_not_a_terminal():
+    """A pipe (CI, a script) as stdin: no key reading, so the demo cannot block on it."""
+    from teleop.demo import KeyControl
+    r, w = os.pipe()
+    try:
+        with os.fdopen(r, "r") as stdin:
+            assert KeyControl.open("s1", "tcp/127.0.0.1:1", stdin=stdin, quiet=True) is None
+    finally:
+        os.close(w)
+
+
+def test_estop_keys_on_a_terminal_send_stop_and_clear():
+    """On a pseudo-terminal, single key presses 'e' and 'c' issue a stop and a clear; other keys nothing."""
+    import pty
+    import time as _time
+
+    from teleop.demo import KeyControl
+    master_fd, slave_fd = pty.openpty()
+    sent = []
+    try:
+        with os.fdopen(slave_fd, "r") as tty_in:
+            assert tty_in.isatty()
+            kc = KeyControl(lambda what: sent.append(what) or {"acknowledged": True, "ack_ms": 1.0}, tty_in,
+                            quiet=True)
+            kc.single_keys()
+            t0 = _time.monotonic()
+            kc.poll(0.05)                                   # nothing typed: returns after the timeout
+            assert _time.monotonic() - t0 < 1.0 and sent == []
+            for ch in (b"x", b"e", b"c"):
+                os.write(master_fd, ch)
+                kc.poll(1.0)
+            kc.close()
+    finally:
+        os.close(master_fd)
+    assert sent == ["stop", "clear"]
+    assert [r["acknowledged"] for r in kc.results] == [True, True]

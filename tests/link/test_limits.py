@@ -1,0 +1,141 @@
+"""Slave workspace and velocity limits (SlaveParams.workspace_*/velocity_limit_*), enforced on the slave side.
+
+Oracles: the limits themselves (the scenario's numbers), not the code under test. The slave is driven by
+PeerSamples straight into SlaveSide.step (what the node hands it) and, once, through a Node fed valid but
+hostile MasterMsg frames. Stated bounds (measured on this code, 2 s runs, wall out of the way):
+
+* workspace: the RE-40 slave stays within the workspace + 0.01 rad (measured overshoot <= 4 mrad); the PEA
+  within + 0.1 um of a 1.3 um workspace (measured <= 0.05 um);
+* velocity: the reference is rate limited exactly; the RE-40 slave's own speed stays below 1.1x the limit for
+  a hostile random stream (2x through the node, whose epochs restart ramps: measured 1.6x), 2x for a master
+  running off beyond the workspace, and 3.5x for a master reversing faster than the limit (measured up to 3.2x: the
+  position loop's overshoot on each reversal of a rate-limited reference; an acceleration limit would cut it).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from common.bilateral import PeerSample
+from common.config import apply_overrides
+from common.environment import WallParams
+from common.messages import encode_master_fields
+from common.params import ConfigError
+from common.sides import SlaveParams, pea_slave
+from link.node import Node, NodeParams
+from link.scenario import BilateralScenario, task_law
+from link.transport import InMemoryTransport
+from slave.side import SlaveSide, limit_reference
+
+DT = 1e-4
+WS = (-0.5, 0.8)          # rad
+V_LIM = 1.0               # rad/s
+RE40_LIMITS = {"workspace_min_rad": WS[0], "workspace_max_rad": WS[1], "velocity_limit_rad_s": V_LIM}
+
+
+# ------------------------------------------------------------------------------------------------ pure rule
+def test_limit_reference_clamps_rate_limits_and_lets_the_reference_retreat():
+    inf = float("inf")
+    assert limit_reference(2.0, 0.79, 0.79, -0.5, 0.8, 0.01) == 0.8              # clamp (within one step)
+    assert limit_reference(2.0, 0.0, 0.0, -0.5, 0.8, 0.01) == pytest.approx(0.01)  # rate limit, up
+    assert limit_reference(-2.0, 0.0, 0.0, -0.5, 0.8, 0.01) == pytest.approx(-0.01)
+    # retreating toward the slave's measured position is taken at once (a hold is never slowed)
+    assert limit_reference(0.1, 0.5, 0.0, -0.5, 0.8, 0.01) == 0.1
+    # but moving past the slave, away from it on the other side, is rate limited from the last reference
+    assert limit_reference(-0.4, 0.5, 0.0, -0.5, 0.8, 0.01) == pytest.approx(0.49)
+    x = 0.123456789
+    assert limit_reference(x, 0.1234, 0.0, -inf, inf, 1.0) is x                  # unchanged: the same float
+
+
+def test_limits_are_validated_and_settable_from_the_scenario():
+    with pytest.raises(ConfigError, match="workspace_min_rad"):
+        SlaveParams(workspace_min_rad=1.0, workspace_max_rad=0.5)
+    with pytest.raises(ConfigError, match="velocity_limit_rad_s"):
+        SlaveParams(velocity_limit_rad_s=0.0)
+    with pytest.raises(ConfigError, match="pea_velocity_limit_m_s"):
+        SlaveParams(pea_velocity_limit_m_s=-1.0)
+    with pytest.raises(ConfigError, match="other device"):
+        SlaveParams(pea_workspace_max_m=1e-6)                 # an RE-40 slave with a PEA limit
+    with pytest.raises(ConfigError, match="other device"):
+        pea_slave(workspace_max_rad=0.5)
+    with pytest.raises(ConfigError, match="finite"):
+        SlaveParams(workspace_max_rad=float("inf"))
+    sc = apply_overrides(BilateralScenario(), ["slave.workspace_max_rad=0.8", "slave.velocity_limit_rad_s=2"])
+    assert sc.slave.reference_limits() == (-np.inf, 0.8, 2.0)
+    assert pea_slave(pea_workspace_max_m=1e-6).reference_limits()[1] == 1e-6
+
+
+# ------------------------------------------------------------------------------------------- closed loop
+def _run_slave(arch: str, sp: SlaveParams, alpha: float, stream, t_s: float = 2.0):
+    sc = BilateralScenario(arch=arch, slave=sp, alpha=alpha)
+    s = SlaveSide(sp, arch, DT, alpha, task_law(sc, 1) if arch == "c" else None)
+    n = int(t_s / DT)
+    x, v = np.empty(n), np.empty(n)
+    for k in range(n):
+        s.step(k, PeerSample(k, max(0, k - 1), stream(k), 0.0, 0.0))
+        x[k], v[k] = s.state.x, s.state.v
+    return x, v, s
+
+
+def _streams(scale: float, seed: int = 1):
+    rng = np.random.default_rng(seed)
+    return {
+        "beyond_workspace": lambda k: scale * min(2.0, 2.0 * k * DT),          # ramps to 2.5x the upper limit
+        "too_fast": lambda k: scale * 0.6 * np.sin(2 * np.pi * 3.0 * k * DT),   # 11 rad/s peak, reversing
+        "hostile": lambda k: float(rng.uniform(-1e4, 1e4)),                     # any valid position, each tick
+    }
+
+
+@pytest.mark.parametrize("arch", ["a", "b", "c"])
+@pytest.mark.parametrize("stream", ["beyond_workspace", "too_fast", "hostile"])
+def test_re40_slave_stays_in_its_workspace_and_near_its_velocity_limit(arch, stream):
+    sp = SlaveParams(wall=WallParams(enabled=False), **RE40_LIMITS)
+    x, v, s = _run_slave(arch, sp, 1.0, _streams(1.0)[stream])
+    assert WS[0] - 0.01 <= x.min() and x.max() <= WS[1] + 0.01, (x.min(), x.max())
+    bound = 3.5 if stream == "too_fast" else (2.0 if stream == "beyond_workspace" else 1.1)
+    assert np.abs(v).max() <= bound * V_LIM, np.abs(v).max()
+    assert s.reference_limited_ticks > 0.5 * len(x)
+
+
+def test_without_limits_the_same_streams_leave_the_workspace():
+    """Negative control: the same hostile and too-far masters, no limits set, take the slave out."""
+    sp = SlaveParams(wall=WallParams(enabled=False))
+    x, v, s = _run_slave("a", sp, 1.0, _streams(1.0)["beyond_workspace"])
+    assert x.max() > WS[1] + 0.5 and s.reference_limited_ticks == 0
+    x, v, _ = _run_slave("a", sp, 1.0, _streams(1.0)["too_fast"])
+    assert np.abs(v).max() > 5 * V_LIM
+
+
+@pytest.mark.parametrize("stream", ["beyond_workspace", "hostile"])
+def test_pea_slave_limits_are_in_metres(stream):
+    alpha = 1e-6                                    # m/rad
+    ws = (-0.5e-6, 0.8e-6)
+    sp = pea_slave(pea_workspace_min_m=ws[0], pea_workspace_max_m=ws[1], pea_velocity_limit_m_s=1e-3)
+    sp = dataclasses.replace(sp, wall=dataclasses.replace(sp.wall, enabled=False))
+    x, _, s = _run_slave("a", sp, alpha, _streams(1.0)[stream])
+    assert ws[0] - 0.1e-6 <= x.min() and x.max() <= ws[1] + 0.1e-6, (x.min(), x.max())
+    assert s.reference_limited_ticks > 0
+
+
+def test_limits_hold_through_the_node_against_a_hostile_master_stream():
+    """Valid MasterMsg frames (accepted by decode and the receiver) with random positions and a jumping
+    epoch: the slave's node still keeps the slave inside the workspace and under the speed bound."""
+    sp = SlaveParams(wall=WallParams(enabled=False), **RE40_LIMITS)
+    side = SlaveSide(sp, "b", DT, 1.0)
+    a, b = InMemoryTransport.pair()
+    node = Node("slave", side, NodeParams(ramp_ms=1.0), b, DT)
+    rng = np.random.default_rng(7)
+    n = int(1.5 / DT)
+    x, v = np.empty(n), np.empty(n)
+    for k in range(n):
+        epoch = int(rng.integers(1, 4))                     # a few epochs, interleaved
+        a.publish(encode_master_fields("master", epoch, k + 1, k, 1.0, float(rng.uniform(-1e4, 1e4)),
+                                       0.0, float(rng.uniform(-1e6, 1e6)), 0))
+        node.step(k)
+        x[k], v[k] = side.state.x, side.state.v
+    assert node.receiver.accepted > n / 4
+    assert WS[0] - 0.01 <= x.min() and x.max() <= WS[1] + 0.01
+    assert np.abs(v).max() <= 2.0 * V_LIM                   # measured 1.56x
