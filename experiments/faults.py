@@ -397,11 +397,11 @@ HOW_MEASURED = """\
 How it was measured: every case runs the hold scenario (the demo scenario: architecture b, slave force limit
 0.03 N·m, wall at 1 rad, 20 ms delay and 1 % loss each way, publishing every 4th tick of 10 kHz; the operator
 pushes the slave into the wall, touching it at about 3 s, by 3.5 s and holds to the end). Lockstep cases run
-the processes' node loop (watchdog 50 ms, master fade 100 ms, soft start 500 ms) deterministically in one
+the processes' node loop (watchdog 50 ms, master fade 100 ms, soft start 500 ms and 0.15 rad/s) deterministically in one
 process (`experiments.lockstep.run_nodes`): every fault kind from 4 s, with the slave at its force limit in
 contact, and the cases marked "at impact" from 2 s (2.5 s for the outage), across the slave's first contact.
-The two "lockstep emulation" kills replace a side by a fresh one (plant at rest at the origin, new epoch), as a
-restarted process does, without its start-up time. Process cases run the master, the slave (and the relay)
+The two "lockstep emulation" kills replace a side by a fresh one (new epoch; the slave at rest at the origin,
+the master's device in the operator's hand), as a restarted process does, without its start-up time. Process cases run the master, the slave (and the relay)
 as OS processes over Zenoh on loopback (or in two network namespaces joined by a veth pair); the fault starts
 at 4.5 s and lasts 1 s (a killed process is restarted after 1 s and needs 1-2 s more to start up). Peak F_s
 is over the fault's start to the run's end. Safe-state times are per side, from the records (`link/safe`,

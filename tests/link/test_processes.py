@@ -361,13 +361,9 @@ def test_distributed_position_error_and_peak_force_agree_with_lockstep(compariso
 test_distributed_position_error_and_peak_force_agree_with_lockstep.__doc__ = COMPARISON_DOC
 
 
-@pytest.mark.xfail(strict=False, reason=(
-    "RMS force error is not within 15 % of lockstep on a loaded 2-vCPU host: it is dominated by ~50 ms around "
-    "first contact (4.4 s) and release (8.4 s), and latency bursts at those instants (Zenoh's SCHED_OTHER "
-    "threads starved by the two SCHED_FIFO loops and other load; one-way age p99 23-395 ms, one burst of 67 ms "
-    "effective m->s delay at 8.3 s) put it at 0.91-1.49x the lockstep reference at the measured median delays "
-    "on the same ticks (5 of 14 runs outside 0.85-1.15; 0.89-1.86x against the nominal 20 ms lockstep), while "
-    "position error stayed within 1.01x (1.14x with an extra CPU hog) and peak force within 0.1 %"))
+# Until the receive path moved to Zenoh's native ring (no Python on Zenoh's threads), latency bursts around
+# first contact and release put this ratio at 0.91-1.49x and the test was an xfail; since then it measured
+# 1.002-1.006 (fair) in three runs on the 2-vCPU machine.
 def test_distributed_force_error_agrees_with_lockstep(comparison, record_property):
     v = comparison["fair"]["rms_force_error"]
     _report(record_property, fair_ratio_rms_force_error=round(v, 3),
