@@ -106,15 +106,18 @@ class SlaveParams(Params):
     workspace_max_rad: float | None = param(None, unit="rad", help="re40: highest position reference the slave "
                                             "tracks")
     velocity_limit_rad_s: float | None = param(None, unit="rad/s", help="re40: fastest the tracked position "
-                                               "reference may move away from the slave", min=0.0,
+                                               "reference may move", min=0.0,
                                                min_exclusive=True)
     pea_workspace_min_m: float | None = param(None, unit="m", help="pea: lowest position reference the slave "
                                               "tracks")
     pea_workspace_max_m: float | None = param(None, unit="m", help="pea: highest position reference the slave "
                                               "tracks")
     pea_velocity_limit_m_s: float | None = param(None, unit="m/s", help="pea: fastest the tracked position "
-                                                 "reference may move away from the slave", min=0.0,
+                                                 "reference may move", min=0.0,
                                                  min_exclusive=True)
+    velocity_limit_ramp_s: float = param(0.1, unit="s", help="with a velocity limit: the time the limited "
+                                         "reference takes to reach it from rest (its acceleration limit is "
+                                         "velocity limit / this)", min=0.0, min_exclusive=True)
 
     def check(self) -> None:
         other = (("pea_workspace_min_m", "pea_workspace_max_m", "pea_velocity_limit_m_s") if self.plant_kind == "re40"

@@ -18,8 +18,8 @@ Two slave devices (``SlaveParams.plant_kind``):
 Reference limits (``SlaveParams.workspace_min_rad/_max_rad, velocity_limit_rad_s`` for the RE-40,
 ``pea_workspace_min_m/_max_m, pea_velocity_limit_m_s`` for the PEA; unset = none): whatever the master sends,
 the position reference the slave's law tracks, ``r = alpha x_m``, goes through :func:`limit_reference` first:
-clamped into the workspace, and moving *away from the slave* by at most ``velocity_limit * dt`` per tick (it
-may move back toward the slave's measured position at once, so a hold or a retreat is never slowed). The
+clamped into the workspace, and moving at most at ``velocity_limit`` with an acceleration of at most
+``velocity_limit / velocity_limit_ramp_s``, braking in time to stop on the target (a trapezoidal profile). The
 limited reference is handed to the law as ``x_m = r / alpha``; when no limit binds, ``x_m`` is passed on
 unchanged (bit for bit). The slave itself then stays within the workspace up to its tracking overshoot, and
 its speed near the velocity limit (tests/link/test_limits.py states and checks the bounds).
@@ -36,6 +36,7 @@ stiffness should rescale them with :func:`pea_hybrid`.
 from __future__ import annotations
 
 import dataclasses
+import math
 
 import numpy as np
 
@@ -49,21 +50,36 @@ from common.sides import (PEA_MRC, PEA_PC, PEA_WALL_STIFFNESS, PLANT_KINDS, Slav
                           pea_hybrid, pea_slave)
 from common.smc import SMMRC
 
-def limit_reference(target: float, prev: float, x_meas: float, lo: float, hi: float, max_step: float) -> float:
-    """The position reference the slave tracks this tick (slave units), from the one asked for.
+def limit_reference(target: float, prev: float, step_prev: float, lo: float, hi: float, max_step: float,
+                    max_dstep: float) -> tuple[float, float]:
+    """The position reference the slave tracks this tick (slave units), from the one asked for, and its step.
 
-    ``target`` is clamped into ``[lo, hi]``; then, relative to last tick's reference ``prev``, it may move at
-    most ``max_step`` (velocity limit x dt), except that any reference between ``prev`` and the slave's
-    measured position ``x_meas`` is taken at once (retreating toward the slave never demands speed). Returns
-    ``target`` itself (the same float) when no limit binds. Pure; ``target`` is finite (decoded messages are).
+    ``target`` is clamped into ``[lo, hi]``. Then the reference moves from last tick's ``prev`` (which moved by
+    ``step_prev``) by a step of at most ``max_step`` (velocity limit x dt), changing by at most ``max_dstep``
+    per tick (acceleration limit x dt^2), and braking in time to stop at the target instead of overshooting
+    it: a trapezoidal velocity profile. A reference that jumps or reverses faster than the slave may move is
+    thus followed at the velocity limit with bounded acceleration (a rate limit alone made the slave's
+    position loop overshoot to 2-3x the limit on each reversal). Returns ``(target, target - prev)`` with the
+    same ``target`` float when no limit binds. Pure; ``target`` is finite (decoded messages are).
     """
     r = lo if target < lo else (hi if target > hi else target)
     d = r - prev
-    if -max_step <= d <= max_step:
-        return r
-    if prev <= r <= x_meas or x_meas <= r <= prev:
-        return r
-    return prev + max_step if d > 0.0 else prev - max_step
+    if max_step == math.inf or (-max_step <= d <= max_step and abs(d - step_prev) <= max_dstep):
+        return r, d
+    if d == 0.0:                     # on the target: stay (the braking below leaves at most one max_dstep)
+        return r, 0.0
+    # fastest step from which the reference can still stop at r, decelerating by max_dstep per tick: the
+    # distance s + (s - a) + (s - 2a) + ... ~ s^2 / 2a + s / 2 must not exceed |d|
+    a = max_dstep
+    stop = a * (math.sqrt(0.25 + 2.0 * abs(d) / a) - 0.5)
+    want = math.copysign(min(max_step, stop), d)
+    dstep = want - step_prev
+    dstep = a if dstep > a else (-a if dstep < -a else dstep)
+    step = step_prev + dstep
+    new = prev + step
+    if (r - new) * d <= 0.0:         # it reaches or would pass the target: stop on it
+        return r, d
+    return new, step
 
 
 def _mix_seed(run_seed: int, sensor_seed: int) -> int:
@@ -119,6 +135,9 @@ class SlaveSide:
         self.seq = 0
         lo, hi, v_max = p.reference_limits()
         self.ref_lo, self.ref_hi, self.ref_step = lo, hi, v_max * dt_s
+        # the acceleration limit: the velocity limit reached from rest in velocity_limit_ramp_s
+        self.ref_dstep = v_max / p.velocity_limit_ramp_s * dt_s * dt_s if v_max != math.inf else math.inf
+        self.ref_step_prev = 0.0
         self.ref_limited = (lo, hi, v_max) != (float("-inf"), float("inf"), float("inf"))
         self.ref_prev: float | None = None   # the reference tracked last tick (slave units)
         self.reference_limited_ticks = 0     # ticks on which a workspace or velocity limit changed it
@@ -129,7 +148,8 @@ class SlaveSide:
             return xm
         r = self.alpha * xm
         prev = self.ref_prev if self.ref_prev is not None else x_meas
-        r_lim = limit_reference(r, prev, x_meas, self.ref_lo, self.ref_hi, self.ref_step)
+        r_lim, self.ref_step_prev = limit_reference(r, prev, self.ref_step_prev, self.ref_lo, self.ref_hi,
+                                                    self.ref_step, self.ref_dstep)
         self.ref_prev = r_lim
         if r_lim == r:
             return xm

@@ -6,10 +6,11 @@ hostile MasterMsg frames. Stated bounds (measured on this code, 2 s runs, wall o
 
 * workspace: the RE-40 slave stays within the workspace + 0.01 rad (measured overshoot <= 4 mrad); the PEA
   within + 0.1 um of a 1.3 um workspace (measured <= 0.05 um);
-* velocity: the reference is rate limited exactly; the RE-40 slave's own speed stays below 1.1x the limit for
-  a hostile random stream (2x through the node, whose epochs restart ramps: measured 1.6x), 2x for a master
-  running off beyond the workspace, and 3.5x for a master reversing faster than the limit (measured up to 3.2x: the
-  position loop's overshoot on each reversal of a rate-limited reference; an acceleration limit would cut it).
+* velocity: the reference follows a trapezoid (velocity limit, acceleration limit = velocity limit / 0.1 s);
+  the RE-40 slave's own speed stays below 1.1x the limit for a hostile random stream (measured <= 0.91x; 2x
+  through the node, whose epochs restart ramps), and below 2x for a master running off beyond the workspace
+  or reversing faster than the limit (measured up to 1.49x and 1.77x: the position loop's overshoot; with a
+  rate limit alone it was 1.9x and 3.2x).
 """
 
 from __future__ import annotations
@@ -37,17 +38,29 @@ RE40_LIMITS = {"workspace_min_rad": WS[0], "workspace_max_rad": WS[1], "velocity
 
 
 # ------------------------------------------------------------------------------------------------ pure rule
-def test_limit_reference_clamps_rate_limits_and_lets_the_reference_retreat():
+def test_limit_reference_clamps_and_follows_a_trapezoid():
     inf = float("inf")
-    assert limit_reference(2.0, 0.79, 0.79, -0.5, 0.8, 0.01) == 0.8              # clamp (within one step)
-    assert limit_reference(2.0, 0.0, 0.0, -0.5, 0.8, 0.01) == pytest.approx(0.01)  # rate limit, up
-    assert limit_reference(-2.0, 0.0, 0.0, -0.5, 0.8, 0.01) == pytest.approx(-0.01)
-    # retreating toward the slave's measured position is taken at once (a hold is never slowed)
-    assert limit_reference(0.1, 0.5, 0.0, -0.5, 0.8, 0.01) == 0.1
-    # but moving past the slave, away from it on the other side, is rate limited from the last reference
-    assert limit_reference(-0.4, 0.5, 0.0, -0.5, 0.8, 0.01) == pytest.approx(0.49)
+    assert limit_reference(2.0, 0.795, 0.005, -0.5, 0.8, 0.01, 0.001)[0] == 0.8       # clamp (within one step)
     x = 0.123456789
-    assert limit_reference(x, 0.1234, 0.0, -inf, inf, 1.0) is x                  # unchanged: the same float
+    assert limit_reference(x, 0.1234, 0.0, -inf, inf, inf, inf)[0] is x                 # no limit: the same float
+    assert limit_reference(x, 0.1234, 0.0, -inf, inf, 1.0, 1.0)[0] is x                 # not binding: the same
+    # from rest toward a far target (closed form): the step grows by max_dstep per tick up to max_step, then
+    # the reference brakes and stops exactly on the target, never past it
+    max_step, max_dstep, target = 0.01, 0.001, 0.5
+    r, step, steps = 0.0, 0.0, []
+    for _ in range(200):
+        r, step = limit_reference(target, r, step, -inf, inf, max_step, max_dstep)
+        steps.append(step)
+        assert r <= target
+    steps = np.asarray(steps)
+    assert steps[:10] == pytest.approx(max_dstep * np.arange(1, 11))                  # accelerating
+    assert steps.max() == pytest.approx(max_step) and (np.abs(steps) <= max_step + 1e-15).all()
+    assert r == target and steps[-1] == 0.0                                           # stopped on it
+    moving = np.flatnonzero(steps)
+    assert (np.abs(np.diff(steps[:moving[-1] + 1])) <= max_dstep + 1e-12).all()       # bounded acceleration
+    # a reversal: moving up at full speed, the target jumps below: the step falls by max_dstep per tick
+    r2, s2 = limit_reference(-1.0, 0.3, max_step, -inf, inf, max_step, max_dstep)
+    assert s2 == pytest.approx(max_step - max_dstep) and r2 == pytest.approx(0.3 + max_step - max_dstep)
 
 
 def test_limits_are_validated_and_settable_from_the_scenario():
@@ -95,7 +108,7 @@ def test_re40_slave_stays_in_its_workspace_and_near_its_velocity_limit(arch, str
     sp = SlaveParams(wall=WallParams(enabled=False), **RE40_LIMITS)
     x, v, s = _run_slave(arch, sp, 1.0, _streams(1.0)[stream])
     assert WS[0] - 0.01 <= x.min() and x.max() <= WS[1] + 0.01, (x.min(), x.max())
-    bound = 3.5 if stream == "too_fast" else (2.0 if stream == "beyond_workspace" else 1.1)
+    bound = 2.0 if stream in ("too_fast", "beyond_workspace") else 1.1
     assert np.abs(v).max() <= bound * V_LIM, np.abs(v).max()
     assert s.reference_limited_ticks > 0.5 * len(x)
 
