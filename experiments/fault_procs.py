@@ -24,7 +24,6 @@ from __future__ import annotations
 import dataclasses
 import os
 import shutil
-import signal
 import socket
 import subprocess
 import sys
@@ -35,6 +34,7 @@ from pathlib import Path
 import numpy as np
 
 from common.config import dump_toml, to_dict
+from link.process import stop_process
 from link.scenario import BilateralScenario, Fault
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -74,18 +74,7 @@ class _Procs:
         self.procs.append(p)
         return p
 
-    @staticmethod
-    def stop(p: subprocess.Popen, grace_s: float = 5.0) -> None:
-        if p.poll() is None:
-            try:
-                p.send_signal(signal.SIGINT)
-                p.wait(timeout=grace_s)
-            except subprocess.TimeoutExpired:
-                p.kill()
-        try:
-            p.wait(timeout=10)
-        except subprocess.TimeoutExpired:  # pragma: no cover - survives SIGKILL
-            pass
+    stop = staticmethod(stop_process)
 
     def cleanup(self) -> None:
         for p in self.procs:

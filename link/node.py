@@ -153,7 +153,7 @@ class Node:
         self.received_frames += len(frames)
         if self.link is not None:
             frames = self.link.step(frames, k)
-        now = time.monotonic()
+        now = time.monotonic() if frames else 0.0    # a clock read only on ticks that received something
         for f in frames:
             msg, reason = try_decode(f, self.expect, self.key)
             if msg is None:

@@ -315,6 +315,22 @@ def _run(role, build_side, scenario_cls, args) -> int:
     return 0
 
 
+def stop_process(p, grace_s: float = 5.0) -> None:
+    """End the process ``p`` (a ``subprocess.Popen``) if it still runs: SIGINT first (a side enters its safe
+    state, flushes and exits 0), SIGKILL after ``grace_s``; always reap it."""
+    import subprocess
+    if p.poll() is None:
+        try:
+            p.send_signal(signal.SIGINT)
+            p.wait(timeout=grace_s)
+        except subprocess.TimeoutExpired:
+            p.kill()
+    try:
+        p.wait(timeout=10)
+    except subprocess.TimeoutExpired:  # pragma: no cover - a process that survives SIGKILL
+        pass
+
+
 def side_metrics(role: str, r: dict, sc) -> dict:
     """What one side can compute alone: tracking of the peer's (received) signals and its own forces."""
     x, peer_x, f, peer_f = r["position/true"], r["position/peer"], r["force/true"], r["force/peer"]

@@ -15,8 +15,6 @@ parallel). Checked for each:
 ``teleop-master`` and ``teleop-slave`` share their code (link/process.py): the slave gets every case, the
 master a sample. About 50 commands; ~25 s of CPU, so ~15 s on an idle 2-vCPU machine (more under load).
 
-Cases that fail today are marked ``xfail(strict=True)`` with the defect they show (see :data:`DEFECTS`): when a
-defect is fixed its cases XPASS, which fails, and the mark must go.
 """
 
 from __future__ import annotations
@@ -35,9 +33,6 @@ ROOT = Path(__file__).resolve().parents[1]
 BIN = Path(sys.executable).parent
 TIMEOUT_S = 60.0                # a bad input is found within the first second or two; this is for a hang
 
-#: Known defects (file, what happens); the proposed fixes are in the report of issue 5's bad-input work.
-DEFECTS: dict[str, str] = {}
-
 INPUTS = {
     "bad_syntax.toml": 'arch = "b"\nduration_s = [1\n',
     "unknown_key.toml": "nosuch = 1\n",
@@ -53,9 +48,8 @@ INPUTS = {
 }
 
 
-def _c(name, prog, args, fragment, xfail_error=None, xfail_started=None):
-    return {"name": name, "prog": prog, "args": args, "fragment": fragment, "xfail_error": xfail_error,
-            "xfail_started": xfail_started}
+def _c(name, prog, args, fragment):
+    return {"name": name, "prog": prog, "args": args, "fragment": fragment}
 
 
 def _side_cases(prog: str) -> list[dict]:
@@ -202,18 +196,11 @@ def results(tmp_path_factory) -> dict:
         return dict(pool.map(one, enumerate(CASES)))
 
 
-def _params(kind: str):
-    out = []
-    for case in CASES:
-        marks = []
-        defect = case[f"xfail_{kind}"]
-        if defect:
-            marks.append(pytest.mark.xfail(strict=True, reason=f"{defect}: {DEFECTS[defect]}"))
-        out.append(pytest.param(case, id=case["name"], marks=marks))
-    return out
+def _params():
+    return [pytest.param(case, id=case["name"]) for case in CASES]
 
 
-@pytest.mark.parametrize("case", _params("error"))
+@pytest.mark.parametrize("case", _params())
 def test_one_clear_error(case, results):
     rc, out, err, _, _ = results[case["name"]]
     prog = case["prog"]
@@ -226,7 +213,7 @@ def test_one_clear_error(case, results):
     assert out.strip() == "", out[-1000:]
 
 
-@pytest.mark.parametrize("case", _params("started"))
+@pytest.mark.parametrize("case", _params())
 def test_nothing_started(case, results):
     rc, _, err, _, left = results[case["name"]]
     assert rc != 0, "the bad input was accepted"
@@ -242,4 +229,3 @@ def test_the_table_covers_every_entry_point_and_input_kind():
                  "set bad key", "set bad value", "listen", "connect", "rerun", "negative duration",
                  "exchange-every", "zenoh config missing", "zenoh config malformed"):
         assert kind in names, kind
-    assert set(DEFECTS) >= {c[k] for c in CASES for k in ("xfail_error", "xfail_started") if c[k]}

@@ -15,7 +15,6 @@ from __future__ import annotations
 import json
 import os
 import random
-import signal
 import socket
 import subprocess
 import sys
@@ -23,6 +22,8 @@ import time
 from pathlib import Path
 
 import numpy as np
+
+from link.process import stop_process
 
 ROOT = Path(__file__).resolve().parents[2]
 DEMO_SCENARIO = ROOT / "experiments" / "scenarios" / "demo.toml"
@@ -118,18 +119,7 @@ class Procs:
         self.logs.clear()
 
 
-def stop(p: subprocess.Popen, grace_s: float = 5.0) -> None:
-    """End ``p`` if it still runs: SIGINT (the sides flush and exit), then SIGKILL; always reap it."""
-    if p.poll() is None:
-        try:
-            p.send_signal(signal.SIGINT)
-            p.wait(timeout=grace_s)
-        except subprocess.TimeoutExpired:
-            p.kill()
-    try:
-        p.wait(timeout=10)
-    except subprocess.TimeoutExpired:  # pragma: no cover - a process that survives SIGKILL
-        pass
+stop = stop_process   # SIGINT, then SIGKILL; always reaps
 
 
 def kill_hard(p: subprocess.Popen) -> float:
