@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import signal
 import subprocess
 import sys
 import time
@@ -286,21 +287,27 @@ def test_teleop_estop_stops_and_clears_both_real_processes(tmp_path):
         session = "e" + uuid.uuid4().hex[:10]
         ep = f"tcp/127.0.0.1:{ph.free_port()}"
         start_at = time.monotonic() + 3.5
-        dur = 12.0
+        # the sides run until this test interrupts them (SIGINT: safe state, flush, exit 0), so a loaded machine
+        # on which each estop tool takes seconds to start cannot end the run before the clear arrives
+        dur = 120.0
         s = procs.start_side("slave", tmp_path / "slave", session, listen=ep, start_at=start_at, duration_s=dur)
         time.sleep(0.3)
         m = procs.start_side("master", tmp_path / "master", session, connect=ep, start_at=start_at,
                              duration_s=dur)
         cli = [sys.executable, "-m", "teleop.cli", "estop", "--session", session, "--connect", ep,
-               "--repeat-s", "0.5", "--wait-s", "3"]
+               "--repeat-s", "0.5", "--wait-s", "5"]
         # the tool takes 1-2 s to start on a loaded machine: the events' ticks in the summaries say when each
         # command arrived; the stop lasts at least as long as the clear's tool takes to start
         while time.monotonic() < start_at + 1.0:
             time.sleep(0.05)
         t_stop_s = time.monotonic() - start_at
-        r1 = subprocess.run(cli, env=env, capture_output=True, text=True, timeout=30)
+        r1 = subprocess.run(cli, env=env, capture_output=True, text=True, timeout=60)
         time.sleep(0.5)
-        r2 = subprocess.run(cli + ["--clear"], env=env, capture_output=True, text=True, timeout=30)
+        r2 = subprocess.run(cli + ["--clear"], env=env, capture_output=True, text=True, timeout=60)
+        time.sleep(3.0)                                  # normal operation after the clear, then stop the run
+        for p in (m, s):
+            assert p.poll() is None, "a side ended before the test interrupted it"
+            p.send_signal(signal.SIGINT)
         for p, out in ((s, tmp_path / "slave"), (m, tmp_path / "master")):
             assert ph.Procs.wait(p, 40) == 0, ph.log_text(out)
     finally:
@@ -313,7 +320,7 @@ def test_teleop_estop_stops_and_clears_both_real_processes(tmp_path):
         ev = summ["estop"]["events"]
         assert [e["kind"] for e in ev] == ["stop", "clear"], ev
         stop, clear = ev
-        assert stop["source"] == "command" and clear["tick"] < int(dur / DT) - 5000, ev
+        assert stop["source"] == "command", ev
         assert stop["latency_ms"] is not None and stop["latency_ms"] < 100.0     # generous; goal: a few ms
         lat[role] = (stop["latency_ms"], clear["latency_ms"])
         rec = ph.read_records(tmp_path / role)
@@ -321,7 +328,7 @@ def test_teleop_estop_stops_and_clears_both_real_processes(tmp_path):
         during = (tick > stop["tick"]) & (tick < clear["tick"])
         assert during.sum() > 0.5 * (clear["tick"] - stop["tick"]) and safe[during].all()
         assert stop["tick"] * DT > t_stop_s                  # the stop did not come before the command
-        after = (tick > clear["tick"] + 2000) & (tick < int(dur / DT) - 100)
+        after = (tick > clear["tick"] + 2000) & (tick < tick[-1] - 100)
         assert after.any() and safe[after].mean() < 0.5      # released: back to normal operation
         if role == "slave":
             assert np.ptp(rec["position/true"][during]) < 0.01
