@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import json
 import os
+import signal
 import subprocess
 import sys
 import time
@@ -146,8 +147,10 @@ def test_secure_slave_accepts_only_the_master(procs, secure_dir, tmp_path, recor
     port = ph.free_port()
     ep = f"tls/127.0.0.1:{port}"
     start_at = time.monotonic() + 3.0
+    # the sides run until the rogues and the stops are done (then SIGINT: safe state, flush, exit 0), so rogue
+    # processes that take seconds to start on a loaded machine still attack a running slave
     kw = dict(scenario=ph.DEMO_SCENARIO, overrides=("to_slave.loss_prob=0", "to_master.loss_prob=0"),
-              duration_s=4.5, start_at=start_at, realtime=False, extra=("--secure", str(secure_dir)))
+              duration_s=120.0, start_at=start_at, realtime=False, extra=("--secure", str(secure_dir)))
     s = procs.start_side("slave", tmp_path / "slave", session, listen=ep, **kw)
     time.sleep(0.3)
     m = procs.start_side("master", tmp_path / "master", session, connect=ep, **kw)
@@ -163,6 +166,9 @@ def test_secure_slave_accepts_only_the_master(procs, secure_dir, tmp_path, recor
     stops = {who: _estop(secure_dir, who, ep, session, hkey, wait_s) for who, wait_s in (("intruder", 0.8),
                                                                                           ("operator", 2.0))}
     reports = {k: _result(p, 30) for k, p in rogues.items()}
+    for p in (m, s):
+        assert p.poll() is None, "a side ended before the test interrupted it"
+        p.send_signal(signal.SIGINT)
     for p, out in ((s, tmp_path / "slave"), (m, tmp_path / "master")):
         assert ph.Procs.wait(p, 30) == 0, ph.log_text(out)
     ss, ms = ph.read_summary(tmp_path / "slave"), ph.read_summary(tmp_path / "master")
@@ -251,7 +257,7 @@ def test_secure_relay_forwards_and_answers_control_queries_only_from_the_operato
               extra=sec + ("--placement", "relay"))
     sp = procs.start_side("slave", tmp_path / "slave", session, listen=ep_s, **kw)
     relay = procs.start([sys.executable, "-m", "link", *sec, "--listen", ep_r, "--connect", ep_s,
-                         "--scenario", str(ph.DEMO_SCENARIO), "--session", session, "--duration-s", "8"],
+                         "--scenario", str(ph.DEMO_SCENARIO), "--session", session, "--duration-s", "60"],
                         log=tmp_path / "relay.log")
     mp = procs.start_side("master", tmp_path / "master", session, connect=ep_r, **kw)
     time.sleep(max(0.0, start_at - time.monotonic()))
