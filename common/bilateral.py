@@ -35,18 +35,24 @@ __all__ = ["SlavePositionLaw", "MasterForceLaw", "SlaveHybridLaw", "TaskParams",
 
 
 class SlavePositionLaw:
-    """(a) slave: SMPC on ``e = alpha x_m(delayed) - x_s``."""
+    """(a) slave: SMPC on ``e = alpha x_m(delayed) - x_s``.
+
+    ``velocity_limit`` (slave units/s; default none): the SMPC's velocity-capped manifold, so the slave device
+    itself, not only its reference, stays near the limit; ``step``'s ``r_dot`` is the rate of the reference
+    ``alpha x_m`` (slave units/s) and ``v`` the device's velocity estimate (None: ``r_dot - e_dot``).
+    """
 
     def __init__(self, p: SMPCParams, mass: float, input_gain: float, dt_s: float, u_min: float, u_max: float,
-                 alpha: float = 1.0):
-        self.pc = SMPC(p, mass, input_gain, dt_s, u_min, u_max)
+                 alpha: float = 1.0, velocity_limit: float = math.inf):
+        self.pc = SMPC(p, mass, input_gain, dt_s, u_min, u_max, velocity_limit)
         self.alpha = alpha
 
     def new_state(self) -> SMPCState:
         return SMPCState()
 
-    def step(self, st: SMPCState, x_s: float, x_m_peer: float, u_applied_prev: float | None = None) -> float:
-        return self.pc.step(st, self.alpha * x_m_peer - x_s, u_applied_prev)
+    def step(self, st: SMPCState, x_s: float, x_m_peer: float, u_applied_prev: float | None = None,
+             r_dot: float = 0.0, v: float | None = None) -> float:
+        return self.pc.step(st, self.alpha * x_m_peer - x_s, u_applied_prev, r_dot, v)
 
 
 class MasterForceLaw:
@@ -65,21 +71,26 @@ class MasterForceLaw:
 
 
 class SlaveHybridLaw:
-    """(b) slave: the SMHC reflex with ``e_p = alpha x_m(delayed) - x_s`` and limits +-``force_limit``."""
+    """(b) slave: the SMHC reflex with ``e_p = alpha x_m(delayed) - x_s`` and limits +-``force_limit``.
+
+    ``velocity_limit``, ``r_dot``, ``v``: as for :class:`SlavePositionLaw`, on the SMHC's inner SMPC.
+    """
 
     def __init__(self, p: SMHCParams, mass: float, input_gain: float, dt_s: float, u_min: float, u_max: float,
-                 force_limit: float, alpha: float = 1.0):
+                 force_limit: float, alpha: float = 1.0, velocity_limit: float = math.inf):
         if not (force_limit > 0 and math.isfinite(force_limit)):
             raise ConfigError(f"force_limit: must be a positive finite force, got {force_limit!r}")
-        self.hc = SMHC(p, mass, input_gain, dt_s, u_min, u_max)
+        self.hc = SMHC(p, mass, input_gain, dt_s, u_min, u_max, velocity_limit)
         self.alpha = alpha
         self.f_lim = force_limit
 
     def new_state(self):
         return self.hc.new_state()
 
-    def step(self, st, x_s: float, f_s: float, x_m_peer: float, u_applied_prev: float | None = None) -> float:
-        return self.hc.step(st, self.alpha * x_m_peer - x_s, f_s, self.f_lim, -self.f_lim, u_applied_prev)
+    def step(self, st, x_s: float, f_s: float, x_m_peer: float, u_applied_prev: float | None = None,
+             r_dot: float = 0.0, v: float | None = None) -> float:
+        return self.hc.step(st, self.alpha * x_m_peer - x_s, f_s, self.f_lim, -self.f_lim, u_applied_prev,
+                            r_dot, v)
 
 
 @dataclasses.dataclass(frozen=True)

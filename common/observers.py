@@ -12,6 +12,9 @@ are evaluated at ``k-1``:
     raw_k = J (q_k - 2 q_{k-1} + q_{k-2})/dt^2 + K_m (q_k - q_{k-2})/(2 dt) - K_t (i_{k-1} + i_{k-2})/2
 
 The observer returns the force **on the environment**, ``F_env = -tau_ext`` (the code base's convention).
+
+:class:`SpeedObserver` (beyond the thesis): the RE-40's velocity from its encoder and applied current, for the
+slave's velocity limit on the device (slave/side.py).
 """
 
 from __future__ import annotations
@@ -19,7 +22,10 @@ from __future__ import annotations
 import dataclasses
 import math
 
+import numpy as np
+
 from common.params import ConfigError, Params, param
+from common.smc import lowpass_coeff
 
 
 @dataclasses.dataclass(frozen=True)
@@ -83,3 +89,101 @@ class ForceObserver:
         st.i2, st.i1 = st.i1, i_prev
         st.y1, st.y2 = y1, y2
         return -y2
+
+
+# ----------------------------------------------------------------------------------------------------------
+# the RE-40's velocity, for a velocity limit on the device (slave.side; beyond the thesis)
+# ----------------------------------------------------------------------------------------------------------
+
+
+class SpeedObserverState:
+    __slots__ = ("x", "v", "d", "y_prev", "v_enc", "hold", "started", "resets")
+
+    def __init__(self):
+        self.x = 0.0
+        self.v = 0.0
+        self.d = 0.0
+        self.y_prev = 0.0
+        self.v_enc = 0.0
+        self.hold = 0
+        self.started = False
+        self.resets = 0
+
+
+class SpeedObserver:
+    """The RE-40 slave's velocity from its encoder and the applied current:
+    ``step(state, x_meas, i_prev, f_env) -> v`` or None while the estimate is not trusted.
+
+    Differencing encoder counts hides most of the motion at low speed (at 0.5 rad/s one count passes every
+    6 ms; the SMPC's filtered error derivative then read 0.1 rad/s while the rotor turned at 1.15 rad/s), so a
+    velocity limit on the device needs a better estimate. A Luenberger observer of the nominal motor (A.1.1)
+    ``J v' = K_t i - K_m v - F_c sgn(v) + d`` with a constant-disturbance state ``d``, stepped with the current
+    applied over the last step and corrected by the count the encoder shows (the centre of its cell).
+    Innovations within a quarter count of the centre are not evidence of a model error (the angle may be
+    anywhere in the cell) and are ignored (dead band). The error dynamics ``(I - L C) A`` have a triple pole
+    at ``exp(-bandwidth dt)`` (Ackermann).
+
+    The rotor's inertia is tiny (1.4e-5 kg m^2), so an unknown torque the model lacks (a wall: 0.03 N m is
+    2200 rad/s^2) throws a slow observer's velocity off by rad/s within milliseconds. Such a model error shows
+    as the prediction leaving the encoder's cell: when the innovation exceeds ``reset_counts`` counts the
+    observer restarts from the encoder (its cell centre, its filtered difference, and ``d`` from the force
+    observer's ``f_env``) and returns None (not trusted) for ``hold_s``; the caller then falls back to the
+    encoder's velocity. Pure: no clock, I/O or global.
+    """
+
+    __slots__ = ("kt", "a01", "a11", "b0", "b1", "l0", "l1", "l2", "fc", "v_eps", "half_dead", "centre",
+                 "reset_dist", "hold_ticks", "a_enc", "inv_dt")
+
+    def __init__(self, mp, encoder, bandwidth_rad_s: float, dt_s: float, reset_counts: float = 0.75,
+                 hold_s: float = 0.01, enc_cutoff_rad_s: float = 400.0):
+        J, km, kt = mp.inertia_kgm2, mp.viscous_nms_per_rad, mp.torque_constant_nm_per_a
+        A = np.array([[1.0, dt_s, dt_s * dt_s / (2.0 * J)], [0.0, 1.0 - km * dt_s / J, dt_s / J], [0.0, 0.0, 1.0]])
+        self.kt = kt
+        self.a01, self.a11 = dt_s, 1.0 - km * dt_s / J
+        self.b0, self.b1 = dt_s * dt_s / (2.0 * J), dt_s / J      # per unit torque (input and disturbance)
+        p = math.exp(-bandwidth_rad_s * dt_s)
+        ca = np.array([1.0, 0.0, 0.0]) @ A
+        obs = np.vstack([ca, ca @ A, ca @ A @ A])
+        phi = np.linalg.matrix_power(A - p * np.eye(3), 3)
+        self.l0, self.l1, self.l2 = (float(g) for g in phi @ np.linalg.solve(obs, np.array([0.0, 0.0, 1.0])))
+        self.fc = mp.coulomb_friction_nm
+        self.v_eps = 0.01                                             # rad/s: the friction's sign blends here
+        res = encoder.resolution_rad
+        self.half_dead = 0.25 * res
+        self.centre = (0.5 - encoder.phase_counts) * res              # reading -> centre of its cell
+        self.reset_dist = reset_counts * res
+        self.hold_ticks = max(1, int(round(hold_s / dt_s)))
+        self.a_enc = lowpass_coeff(enc_cutoff_rad_s, dt_s)
+        self.inv_dt = 1.0 / dt_s
+
+    def step(self, st: SpeedObserverState, x_meas: float, i_prev: float, f_env: float = 0.0) -> float | None:
+        y = x_meas + self.centre
+        if not st.started:
+            st.x, st.v, st.d, st.y_prev, st.v_enc = y, 0.0, -f_env, y, 0.0
+            st.hold, st.started = self.hold_ticks, True
+            return None
+        a = self.a_enc
+        st.v_enc = a * st.v_enc + (1.0 - a) * (y - st.y_prev) * self.inv_dt
+        st.y_prev = y
+        v = st.v
+        tau = self.kt * i_prev + st.d
+        if self.fc > 0.0:
+            s = v / self.v_eps
+            tau -= self.fc * (1.0 if s > 1.0 else (-1.0 if s < -1.0 else s))
+        xp = st.x + self.a01 * v + self.b0 * tau
+        vp = self.a11 * v + self.b1 * tau
+        nu = y - xp
+        if nu > self.reset_dist or nu < -self.reset_dist:   # the model missed a torque: restart from the encoder
+            st.x, st.v, st.d = y, st.v_enc, -f_env
+            st.hold = self.hold_ticks
+            st.resets += 1
+            return None
+        h = self.half_dead
+        nu = nu - h if nu > h else (nu + h if nu < -h else 0.0)
+        st.x = xp + self.l0 * nu
+        st.v = vp + self.l1 * nu
+        st.d = st.d + self.l2 * nu
+        if st.hold > 0:
+            st.hold -= 1
+            return None
+        return st.v

@@ -13,6 +13,7 @@ Implemented (thesis equation numbers):
   ``[G_x B]^{-1}`` and is not a parameter (THESIS-NOTES); ``lambda`` scales ``[G_x B]^{-1} = M / b_u``.
   ``sigma_dot`` is the backward difference, as in the workable reading of (2.20)-(2.21); the error derivative
   is low-pass filtered (first order, ``deriv_cutoff_rad_s``) because differencing encoder counts spikes.
+  Optionally (beyond the thesis, off by default) a velocity-capped manifold bounds the device's speed.
 * :func:`slope` the adaptive manifold slope (3.54): ``none``, ``first`` ``D0 + D1/(1+D2|e|)``, ``second``
   ``D0 - D1/(1+D2|e|)`` (Fig. 3.18a) and ``second_unbounded`` ``D0 + D1|e|`` (Fig. 3.18b).
 * :class:`SMFC` force control (3.32), ``sigma_f = F_ref - F`` (3.20)-(3.21) with ``F`` the force on the
@@ -96,7 +97,7 @@ class SMPCParams(Params):
 
 
 class SMPCState:
-    __slots__ = ("u", "sigma", "e", "de", "started")
+    __slots__ = ("u", "sigma", "e", "de", "started", "capped")
 
     def __init__(self, u0: float = 0.0):
         self.u = u0
@@ -104,16 +105,33 @@ class SMPCState:
         self.e = 0.0
         self.de = 0.0
         self.started = False
+        self.capped = 0          # with a velocity limit: +1 / -1 while it bounds sigma, else 0
 
 
 class SMPC:
-    """``step(state, e, u_applied_prev=None) -> u`` with ``e = x_ref - x_measured``."""
+    """``step(state, e, u_applied_prev=None, r_dot=0, v=None) -> u`` with ``e = x_ref - x_measured``.
 
-    __slots__ = ("p", "gain", "c", "a", "dt", "u_min", "u_max", "slope_p", "const_d")
+    Velocity-capped manifold (``v_limit``, beyond the thesis; off by default, and then the law is (3.19)
+    bit for bit). On ``sigma = C e + e_dot = 0`` the device moves at ``x_dot = r_dot + C e``, which exceeds
+    any velocity limit when the error is large. With ``v_limit`` finite, sigma is clipped to
+    ``[-v_limit - v, v_limit - v]``, ``v`` the device's velocity: the manifold never asks the device to move
+    faster than ``v_limit``. With ``v = x_dot = r_dot - e_dot`` this is ``sigma = clamp(r_dot + C e, +-v_limit)
+    - x_dot``, a manifold whose desired velocity is capped (``r_dot`` the reference's rate); a caller with a
+    better velocity estimate than the error's filtered difference (an encoder's counts hide most of the
+    motion at low speed) passes it as ``v``. The clip is continuous at its edges, acts on sigma before the
+    increment, and leaves the stored ``u`` the applied input, so it neither kicks nor winds up.
+    ``state.capped`` tells whether the clip bound this step (+1 / -1 / 0).
+    """
 
-    def __init__(self, p: SMPCParams, mass: float, input_gain: float, dt_s: float, u_min: float, u_max: float):
+    __slots__ = ("p", "gain", "c", "a", "dt", "u_min", "u_max", "slope_p", "const_d", "v_limit")
+
+    def __init__(self, p: SMPCParams, mass: float, input_gain: float, dt_s: float, u_min: float, u_max: float,
+                 v_limit: float = math.inf):
         if not (mass > 0 and input_gain > 0 and dt_s > 0 and u_min < u_max):
             raise ConfigError("SMPC: mass, input gain and dt must be > 0 and u_min < u_max")
+        if not v_limit > 0.0:
+            raise ConfigError(f"SMPC: v_limit must be > 0 (math.inf = no limit), got {v_limit!r}")
+        self.v_limit = v_limit
         self.p = p
         self.gain = p.lam * mass / input_gain          # lambda [G_x B]^{-1}, B = [0; b_u / M]
         self.c = p.c_per_s
@@ -131,13 +149,28 @@ class SMPC:
         state.sigma = self.c * e
         state.started = True
 
-    def step(self, state: SMPCState, e: float, u_applied_prev: float | None = None) -> float:
-        if not state.started:
+    def step(self, state: SMPCState, e: float, u_applied_prev: float | None = None, r_dot: float = 0.0,
+             v: float | None = None, cap: bool = True) -> float:
+        first = not state.started
+        if first:
             self.reset(state, e, state.u if u_applied_prev is None else u_applied_prev)
         raw = (e - state.e) / self.dt
         a = self.a
         de = a * state.de + (1.0 - a) * raw
         sigma = self.c * e + de
+        vl = self.v_limit
+        if vl != math.inf and cap:
+            v_dev = r_dot - de if v is None else v
+            if sigma > vl - v_dev:
+                sigma, state.capped = vl - v_dev, 1
+            elif sigma < -vl - v_dev:
+                sigma, state.capped = -vl - v_dev, -1
+            else:
+                state.capped = 0
+            if first:
+                state.sigma = sigma     # bumpless start on the capped manifold
+        elif vl != math.inf:
+            state.capped = 0
         d = self.const_d if self.const_d is not None else slope(self.slope_p, abs(e))
         u_prev = state.u if u_applied_prev is None else u_applied_prev
         u = u_prev + self.gain * ((sigma - state.sigma) / self.dt + d * sigma)
@@ -422,11 +455,13 @@ class SMHC:
 
     ``e_p = x_ref - x_measured`` is the actual position error, ``f_hat`` the measured or observed force on the
     environment, ``f_lim_pos > 0 > f_lim_neg`` the force references/limits (Section 4.3 uses +-F_lim). The
-    selected error and the mode (``MODE_*``) are left in the state.
+    selected error and the mode (``MODE_*``) are left in the state. ``v_limit``, ``r_dot``, ``v``: the inner
+    SMPC's velocity-capped manifold (see :class:`SMPC`; off by default), applied to the selected error.
     """
 
-    def __init__(self, p: SMHCParams, mass: float, input_gain: float, dt_s: float, u_min: float, u_max: float):
-        self.pc = SMPC(p.position, mass, input_gain, dt_s, u_min, u_max)
+    def __init__(self, p: SMHCParams, mass: float, input_gain: float, dt_s: float, u_min: float, u_max: float,
+                 v_limit: float = math.inf):
+        self.pc = SMPC(p.position, mass, input_gain, dt_s, u_min, u_max, v_limit)
         est = p.estimator
         self.inv = 1.0 / (est.d_per_s * est.stiffness_estimate)  # [D_f G_f A_hat]^{-1}, position part
         self.d = est.d_per_s
@@ -439,7 +474,7 @@ class SMHC:
         return SMHCState(u0)
 
     def step(self, st: SMHCState, e_p: float, f_hat: float, f_lim_pos: float, f_lim_neg: float,
-             u_applied_prev: float | None = None) -> float:
+             u_applied_prev: float | None = None, r_dot: float = 0.0, v: float | None = None) -> float:
         sp = f_lim_pos - f_hat
         sn = f_lim_neg - f_hat
         if not st.started:
@@ -482,4 +517,7 @@ class SMHC:
         st.sig_pos, st.sig_neg, st.dsig_pos, st.dsig_neg = sp, sn, dsp, dsn
         st.mode = mode
         st.e_sel = e
-        return self.pc.step(st.pc, e, u_applied_prev)
+        # the velocity cap (if any) acts in position mode only: in a force mode the SMPC tracks an estimated
+        # error whose rate is not the reference's, and the reflex must be free to retreat as fast as the
+        # environment pushes (a capped retreat lets the contact force rise)
+        return self.pc.step(st.pc, e, u_applied_prev, r_dot, v, mode == MODE_POSITION)

@@ -21,8 +21,13 @@ the position reference the slave's law tracks, ``r = alpha x_m``, goes through :
 clamped into the workspace, and moving at most at ``velocity_limit`` with an acceleration of at most
 ``velocity_limit / velocity_limit_ramp_s``, braking in time to stop on the target (a trapezoidal profile). The
 limited reference is handed to the law as ``x_m = r / alpha``; when no limit binds, ``x_m`` is passed on
-unchanged (bit for bit). The slave itself then stays within the workspace up to its tracking overshoot, and
-its speed near the velocity limit (tests/link/test_limits.py states and checks the bounds).
+unchanged (bit for bit). The slave itself then stays within the workspace up to its tracking overshoot. The
+reference's limit alone let the RE-40 overshoot it (1.25x-1.77x: its position loop limit-cycles on the encoder's
+counts), so in architectures a and b the RE-40's SMPC also caps its sliding manifold's velocity
+(``common.smc.SMPC`` ``v_limit``; ``SlaveParams.velocity_limit_device``), acting on the velocity of
+:class:`common.observers.SpeedObserver` (the encoder's filtered difference hides the motion at low speed), in position mode only
+(the hybrid reflex stays uncapped). The PEA and architecture c limit the reference alone.
+tests/link/test_limits.py states and checks the bounds.
 
 PEA gains (copied from ``experiments/pea_presets.py`` and ``experiments/ch4.py``, which are tuned on the same
 plant, sensors and 1e-4 s period; see their docstrings for the loop-gain arithmetic): the SMPC (3.19)
@@ -42,13 +47,14 @@ import numpy as np
 
 from common.bilateral import PeerSample, SlaveHybridLaw, SlavePositionLaw, TaskLaw
 from common.environment import evaluate
-from common.observers import ForceObserver, ObserverState
+from common.observers import ForceObserver, ObserverState, SpeedObserver, SpeedObserverState
 from common.plants import PEAPlant, PlantState, dc_motor, pea_mechanics
 from common.sensors import Encoder, NoisySensor
 # the parameters live in common/sides.py (shared with the master's process); re-exported here
 from common.sides import (PEA_MRC, PEA_PC, PEA_WALL_STIFFNESS, PLANT_KINDS, SlaveParams,  # noqa: F401
                           pea_hybrid, pea_slave)
 from common.smc import SMMRC
+
 
 def limit_reference(target: float, prev: float, step_prev: float, lo: float, hi: float, max_step: float,
                     max_dstep: float) -> tuple[float, float]:
@@ -117,10 +123,23 @@ class SlaveSide:
                                           mp.torque_constant_nm_per_a, dt_s)
             self.obs_state = ObserverState()
             pos_law, hyb_law = p.position_law, p.hybrid
+        # the velocity limit on the device itself (RE-40, a and b): the SMPC's velocity-capped manifold, acting
+        # on the observed velocity (or, without the observer, on r_dot - e_dot). Not on the PEA: its SMPC is
+        # an integral law on a stiffness-dominated plant (THESIS-NOTES), whose sigma is no velocity error (to
+        # move at v it needs sigma ~ 9 v), so a capped sigma stalls it near 0.1x the limit; its tracking is
+        # tight enough that the limited reference bounds it (tests/link/test_limits.py).
+        v_lim = (p.reference_limits()[2] if p.velocity_limit_device and arch in ("a", "b") and not self.pea
+                 else math.inf)
+        self.v_cap = v_lim
+        self.speed_obs = None
+        if v_lim != math.inf and not self.pea and p.speed_observer_rad_s > 0.0:
+            self.speed_obs = SpeedObserver(p.plant, p.encoder, p.speed_observer_rad_s, dt_s)
+            self.speed_state = SpeedObserverState()
+        self.v_hat: float | None = None
         if arch == "a":
-            self.law = SlavePositionLaw(pos_law, mass, gain, dt_s, lo, hi, alpha)
+            self.law = SlavePositionLaw(pos_law, mass, gain, dt_s, lo, hi, alpha, v_lim)
         elif arch == "b":
-            self.law = SlaveHybridLaw(hyb_law, mass, gain, dt_s, lo, hi, p.force_limit, alpha)
+            self.law = SlaveHybridLaw(hyb_law, mass, gain, dt_s, lo, hi, p.force_limit, alpha, v_lim)
         elif arch == "c":
             if task is None:
                 raise ValueError("architecture c needs the task law")
@@ -166,6 +185,8 @@ class SlaveSide:
         if not self.pea:
             self.x_meas = self.encoder.read(self.state.x)
             self.f_hat = self.observer.step(self.obs_state, self.x_meas, self.u)
+            if self.speed_obs is not None:
+                self.v_hat = self.speed_obs.step(self.speed_state, self.x_meas, self.u, self.f_hat)
         xw, vw = self.wall_at(tick * self.dt)
         self.plant.step(self.state, self.u, 0.0, 0.0, 0.0, xw, vw)
 
@@ -183,12 +204,21 @@ class SlaveSide:
         t = tick * self.dt
         x_meas = self.encoder.read(self.state.x)
         f_hat = self.observer.step(self.obs_state, x_meas, self.u)
+        if self.speed_obs is not None:
+            self.v_hat = self.speed_obs.step(self.speed_state, x_meas, self.u, f_hat)
         xm = self._limited_peer_position(peer.position if peer is not None else 0.0, x_meas)
         if self.arch == "a":
-            u = self.law.step(self.law_state, x_meas, xm)
+            if self.v_cap == math.inf:
+                u = self.law.step(self.law_state, x_meas, xm)
+            else:
+                u = self.law.step(self.law_state, x_meas, xm, None, self.ref_step_prev / self.dt, self.v_hat)
             mode = 0
         elif self.arch == "b":
-            u = self.law.step(self.law_state, x_meas, f_hat, xm)
+            if self.v_cap == math.inf:
+                u = self.law.step(self.law_state, x_meas, f_hat, xm)
+            else:
+                u = self.law.step(self.law_state, x_meas, f_hat, xm, None, self.ref_step_prev / self.dt,
+                                  self.v_hat)
             mode = self.law_state.mode
         else:
             fm = peer.force if peer is not None else 0.0

@@ -500,3 +500,111 @@ def test_controller_constructors_reject_bad_plants():
         SMFC(SMFCParams(), J, KT, DT, 1, -1)
     with pytest.raises(ConfigError):
         SMPC(SMPCParams(), J, KT, 0.0, -1, 1)
+
+
+# ----------------------------------------------------------------------------------------------------------
+# SMPC velocity-capped manifold (v_limit): off = (3.19) bit for bit; on = the device's speed is bounded
+# ----------------------------------------------------------------------------------------------------------
+
+
+def _random_errors(n: int = 4000, seed: int = 3) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    return np.cumsum(rng.normal(0.0, 2e-3, n)) + 0.05 * np.sin(np.arange(n) * 2e-3)
+
+
+@pytest.mark.parametrize("v_limit", [math.inf, 1e12])
+def test_smpc_velocity_cap_that_never_binds_is_bit_for_bit_the_plain_law(v_limit):
+    """v_limit = inf (the default) or a cap that never binds: every output identical to the plain SMPC, with
+    and without an applied-input override, whatever r_dot and v are passed."""
+    p = SMPCParams(c_per_s=100.0, slope=SlopeParams(d0_per_s=150.0), lam=0.03, deriv_cutoff_rad_s=400.0)
+    plain, capped = SMPC(p, J, KT, DT, -10.0, 10.0), SMPC(p, J, KT, DT, -10.0, 10.0, v_limit)
+    s0, s1 = SMPCState(), SMPCState()
+    for k, e in enumerate(_random_errors()):
+        applied = None if k % 7 else 0.5 * s0.u
+        u0 = plain.step(s0, float(e), applied)
+        u1 = capped.step(s1, float(e), applied, r_dot=0.3 * math.sin(k * 1e-3), v=0.1 if k % 2 else None)
+        assert u0 == u1 and s0.sigma == s1.sigma and s0.de == s1.de and s1.capped == 0
+
+
+def test_smhc_velocity_cap_that_never_binds_is_bit_for_bit_the_plain_smhc():
+    hp = hybrid_params(0.2)
+    a, b = SMHC(hp, J, KT, DT, -10.0, 10.0), SMHC(hp, J, KT, DT, -10.0, 10.0, 1e12)
+    sa, sb = a.new_state(), b.new_state()
+    rng = np.random.default_rng(5)
+    for k, e in enumerate(_random_errors(seed=4)):
+        f = float(rng.uniform(-1.5, 1.5)) if k > 2000 else 0.0          # through both force limits too
+        assert a.step(sa, float(e), f, 1.0, -1.0) == b.step(sb, float(e), f, 1.0, -1.0, None, 0.2, 0.0)
+        assert sa.mode == sb.mode
+
+
+@pytest.mark.parametrize("bad", [0.0, -1.0, math.nan])
+def test_smpc_velocity_limit_is_validated(bad):
+    with pytest.raises(ConfigError, match="v_limit"):
+        SMPC(SMPCParams(), J, KT, DT, -1.0, 1.0, bad)
+
+
+@pytest.mark.parametrize("sign", [+1, -1])
+def test_smpc_velocity_cap_moves_the_ideal_plant_to_a_far_target_at_the_limit(sign):
+    """Closed form of the capped manifold on an ideal double integrator (exact position and velocity):
+    toward a far constant target, sigma = clamp(C e, +-v_lim) - x_dot -> 0 gives x_dot = v_lim until
+    C |e| < v_lim, then e_dot = -C e (no overshoot); the speed never exceeds the limit by more than the
+    reaching transient."""
+    c, d, v_lim, target = 60.0, 300.0, 0.5, sign * 1.0
+    mech = ideal_motor()
+    plant = ContactPlant(mech, DT)
+    ctl = SMPC(SMPCParams(c_per_s=c, slope=SlopeParams(d0_per_s=d), lam=1.0, deriv_cutoff_rad_s=0.0),
+               J, KT, DT, mech.u_min, mech.u_max, v_lim)
+    st, ps = SMPCState(), PlantState()
+    n = 40000
+    x, v = np.empty(n), np.empty(n)
+    for k in range(n):
+        ctl.step(st, target - ps.x, None, 0.0, ps.v)   # r_dot = 0: the target is constant
+        plant.step(ps, st.u)
+        x[k], v[k] = ps.x, ps.v
+    cruise = (np.abs(target - x) > 1.5 * v_lim / c) & (np.arange(n) > 2000)
+    assert cruise.sum() > 10000
+    assert sign * v[cruise] == pytest.approx(v_lim, rel=1e-6)         # settles at the limit
+    assert np.abs(v).max() <= v_lim * 1.01
+    assert sign * (x - target).max() <= 1e-9 and x[-1] == pytest.approx(target, abs=1e-6)
+    # and the same with the velocity taken from the error itself (v=None: x_dot = r_dot - e_dot)
+    st2, ps2 = SMPCState(), PlantState()
+    for k in range(n):
+        ctl.step(st2, target - ps2.x)
+        plant.step(ps2, st2.u)
+        if k == n // 4:
+            assert sign * ps2.v == pytest.approx(v_lim, rel=1e-3)
+
+
+def test_smpc_velocity_cap_neither_winds_up_nor_kicks():
+    """Saturated while the cap binds: the stored u is the applied one (anti-windup), and sigma is continuous
+    where the cap starts to bind (no jump of the increment)."""
+    mech = ideal_motor(u_lim=0.02)               # too weak to reach the limit quickly: saturates
+    plant = ContactPlant(mech, DT)
+    ctl = SMPC(SMPCParams(c_per_s=60.0, slope=SlopeParams(d0_per_s=300.0), lam=1.0, deriv_cutoff_rad_s=0.0),
+               J, KT, DT, mech.u_min, mech.u_max, 0.5)
+    st, ps = SMPCState(), PlantState()
+    sig, saturated, peak_v = [], 0, 0.0
+    for k in range(30000):
+        u = ctl.step(st, 0.5 - ps.x, None, 0.0, ps.v)
+        assert mech.u_min <= u <= mech.u_max and st.u == u
+        saturated += abs(u) == mech.u_max
+        plant.step(ps, u)
+        sig.append(st.sigma)
+        peak_v = max(peak_v, abs(ps.v))
+    assert saturated > 100                         # it did saturate while the cap was binding
+    assert peak_v <= 0.5 * 1.01 and ps.x == pytest.approx(0.5, abs=1e-4)
+    assert np.abs(np.diff(sig)).max() < 0.1       # sigma moves smoothly (its scale here is ~0.5)
+
+
+def test_smhc_velocity_cap_acts_in_position_mode_only():
+    """In a force mode the reflex is never capped: it may retreat as fast as the environment pushes."""
+    hp = hybrid_params(0.0)
+    capped = SMHC(hp, J, KT, DT, -10.0, 10.0, 1e-3)
+    sc = capped.new_state()
+    for k in range(200):
+        f = 2.0 if k >= 100 else 0.0            # above the +1 limit from k = 100: force mode
+        capped.step(sc, 0.01, f, 1.0, -1.0, None, 0.0, 0.0)
+        if k < 100:
+            assert sc.pc.capped == 1              # position mode: the tiny cap binds
+        else:
+            assert sc.mode == MODE_FORCE_POS and sc.pc.capped == 0

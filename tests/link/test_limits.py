@@ -6,11 +6,15 @@ hostile MasterMsg frames. Stated bounds (measured on this code, 2 s runs, wall o
 
 * workspace: the RE-40 slave stays within the workspace + 0.01 rad (measured overshoot <= 4 mrad); the PEA
   within + 0.1 um of a 1.3 um workspace (measured <= 0.05 um);
-* velocity: the reference follows a trapezoid (velocity limit, acceleration limit = velocity limit / 0.1 s);
-  the RE-40 slave's own speed stays below 1.1x the limit for a hostile random stream (measured <= 0.91x; 2x
-  through the node, whose epochs restart ramps), and below 2x for a master running off beyond the workspace
-  or reversing faster than the limit (measured up to 1.49x and 1.77x: the position loop's overshoot; with a
-  rate limit alone it was 1.9x and 3.2x).
+* velocity: the reference follows a trapezoid (velocity limit, acceleration limit = velocity limit / 0.1 s).
+  The RE-40 slave's own speed (architectures a, b: the SMPC's velocity-capped manifold on the observed
+  velocity, SlaveParams.velocity_limit_device) stays below 1.1x the limit for every master stream, also
+  through the node (measured <= 1.004x; before the cap 1.25x/1.77x for a master running off beyond the
+  workspace / reversing faster than the limit, 0.91x for a hostile stream, 1.14x through the node). The far
+  target's cruise settles at the limit (the closed form of the capped manifold). Architecture c (task law,
+  reference limit only) stays below 2x (measured 1.49x). The PEA (reference limit only: its SMPC's sigma is
+  no velocity error, see slave/side.py) moves at most 1.1x its limit per tick (measured <= 1.08x).
+* contact: the cap never raises the peak contact force (architecture b's reflex is uncapped in force mode).
 """
 
 from __future__ import annotations
@@ -22,7 +26,7 @@ import pytest
 
 from common.bilateral import PeerSample
 from common.config import apply_overrides
-from common.environment import WallParams
+from common.environment import WallParams, constant
 from common.messages import encode_master_fields
 from common.params import ConfigError
 from common.sides import SlaveParams, pea_slave
@@ -108,9 +112,62 @@ def test_re40_slave_stays_in_its_workspace_and_near_its_velocity_limit(arch, str
     sp = SlaveParams(wall=WallParams(enabled=False), **RE40_LIMITS)
     x, v, s = _run_slave(arch, sp, 1.0, _streams(1.0)[stream])
     assert WS[0] - 0.01 <= x.min() and x.max() <= WS[1] + 0.01, (x.min(), x.max())
-    bound = 2.0 if stream in ("too_fast", "beyond_workspace") else 1.1
+    bound = 2.0 if arch == "c" and stream in ("too_fast", "beyond_workspace") else 1.1
     assert np.abs(v).max() <= bound * V_LIM, np.abs(v).max()
     assert s.reference_limited_ticks > 0.5 * len(x)
+
+
+def test_re40_far_target_cruise_settles_at_the_velocity_limit():
+    """Closed form: on the capped manifold a far target is approached at v_lim (encoder quantisation aside)."""
+    sp = SlaveParams(wall=WallParams(enabled=False), **RE40_LIMITS)
+    x, v, s = _run_slave("a", sp, 1.0, _streams(1.0)["beyond_workspace"])
+    cruise = (x > 0.2) & (x < 0.7)
+    assert cruise.sum() > 3000
+    assert np.median(v[cruise]) == pytest.approx(V_LIM, rel=0.02)
+    assert np.abs(v[cruise] - V_LIM).max() <= 0.05 * V_LIM
+
+
+def test_without_the_device_cap_the_slave_overshoots_its_limit():
+    """Negative control: the limited reference alone (velocity_limit_device=False) lets the device run above it."""
+    sp = SlaveParams(wall=WallParams(enabled=False), velocity_limit_device=False, **RE40_LIMITS)
+    _, v, _ = _run_slave("a", sp, 1.0, _streams(1.0)["too_fast"])
+    assert np.abs(v).max() > 1.3 * V_LIM
+
+
+def test_re40_speed_observer_tracks_the_true_velocity_in_free_motion():
+    """Oracle: the simulated rotor's velocity. When trusted, the observer is within 0.05 rad/s of it, where the
+    encoder's filtered difference is off by up to 1 rad/s."""
+    sp = SlaveParams(wall=WallParams(enabled=False), **RE40_LIMITS)
+    s = SlaveSide(sp, "a", DT, 1.0)
+    f = _streams(1.0)["too_fast"]
+    errs = []
+    for k in range(10000):
+        v_true = s.state.v                      # the velocity at the instant the encoder is read
+        s.step(k, PeerSample(k, max(0, k - 1), f(k), 0.0, 0.0))
+        if s.v_hat is not None:
+            errs.append(s.v_hat - v_true)
+    assert len(errs) > 9000 and np.abs(errs).max() < 0.05
+
+
+@pytest.mark.parametrize("arch", ["a", "b"])
+@pytest.mark.parametrize("stream", ["hold", "too_fast"])
+def test_the_device_cap_never_raises_the_contact_force(arch, stream):
+    """A wall at 0.1 rad inside the workspace: the device cap does not raise the peak true contact force."""
+    f = (lambda k: 0.2) if stream == "hold" else _streams(1.0)["too_fast"]
+    peaks = []
+    for dev in (False, True):
+        sp = SlaveParams(wall=WallParams(position=constant(0.1)), velocity_limit_device=dev, **RE40_LIMITS)
+        s = SlaveSide(sp, arch, DT, 1.0)
+        peak = 0.0
+        for k in range(15000):
+            s.step(k, PeerSample(k, max(0, k - 1), f(k), 0.0, 0.0))
+            peak = max(peak, s.true_force((k + 1) * DT))
+        peaks.append(peak)
+    assert peaks[0] > 0.0
+    if arch == "b":     # the reflex (uncapped in force mode): the same peak, at its limit
+        assert peaks[1] <= peaks[0] * 1.001 and peaks[1] <= 1.02 * sp.force_limit, peaks
+    else:               # a: the position loop pushing 0.1 rad into the wall; measured +0.4 % (hold), -26 %
+        assert peaks[1] <= peaks[0] * 1.01, peaks
 
 
 def test_without_limits_the_same_streams_leave_the_workspace():
@@ -133,6 +190,22 @@ def test_pea_slave_limits_are_in_metres(stream):
     assert s.reference_limited_ticks > 0
 
 
+@pytest.mark.parametrize("arch", ["a", "b"])
+@pytest.mark.parametrize("stream", ["beyond_workspace", "too_fast", "hostile"])
+def test_pea_slave_speed_stays_near_its_velocity_limit(arch, stream):
+    """A limit that binds (100 um/s, reached in 1 ms; the strain gauge's noise moves the tip ~3 um/s): the
+    PEA's displacement per tick stays within 1.1x the limit. The PEA's velocity at the sampling instants is
+    not its speed (its fast pole moves it early in each ZOH step), hence dx/dt."""
+    v_lim, ws = 1e-4, (-0.5e-6, 0.8e-6)
+    sp = pea_slave(pea_workspace_min_m=ws[0], pea_workspace_max_m=ws[1], pea_velocity_limit_m_s=v_lim,
+                   velocity_limit_ramp_s=1e-3)
+    sp = dataclasses.replace(sp, wall=dataclasses.replace(sp.wall, enabled=False))
+    x, _, s = _run_slave(arch, sp, 1e-4, _streams(1.0)[stream])
+    speed = np.abs(np.diff(x)) / DT
+    assert speed.max() <= 1.1 * v_lim, speed.max() / v_lim
+    assert speed.max() >= 0.9 * v_lim                 # the limit did bind
+
+
 def test_limits_hold_through_the_node_against_a_hostile_master_stream():
     """Valid MasterMsg frames (accepted by decode and the receiver) with random positions and a jumping
     epoch: the slave's node still keeps the slave inside the workspace and under the speed bound."""
@@ -151,4 +224,4 @@ def test_limits_hold_through_the_node_against_a_hostile_master_stream():
         x[k], v[k] = side.state.x, side.state.v
     assert node.receiver.accepted > n / 4
     assert WS[0] - 0.01 <= x.min() and x.max() <= WS[1] + 0.01
-    assert np.abs(v).max() <= 2.0 * V_LIM                   # measured 1.56x
+    assert np.abs(v).max() <= 1.1 * V_LIM                   # measured 0.997x (1.14x without the device cap)
