@@ -217,6 +217,8 @@ def run_case(sc: BilateralScenario, fault: Fault, folder: Path) -> dict:
                       "--listen", f"tcp/127.0.0.1:{_free_port()}", "--connect", ep_s, "--connect", ep_m,
                       "--period-ms", "1"]
     start_at = time.monotonic() + STARTUP_S
+    if relay_args is not None:
+        relay_args += ["--start-at", repr(start_at)]   # relay ticks and fault windows on the sides' clock
     events: dict[str, float] = {}
     n_ticks = int(round(sc.duration_s / sc.dt_s))
 

@@ -5,10 +5,31 @@ to both raw keys, passes each direction's frames through the same pure link mode
 (:mod:`link.model`: delay, jitter, loss, bursts, duplication, outages) and republishes them on
 ``teleop/<session>/<role>/state``, which the peer subscribes to. It never decodes or alters a frame.
 
+Scripted faults: each direction's link model is the scenario's ``to_slave`` / ``to_master`` link with the
+scenario's link faults (``[[faults]]`` of kind outage, burst_loss, jitter, duplicate, delay) for that direction
+added to its fault timeline (:meth:`link.scenario.BilateralScenario.link_params`), the same timeline lockstep
+runs and the inline placement apply. Process and network faults (kill_*, netns_cut) are not the relay's: the
+fault runner carries them out. Nodes in the relay placement apply no link model of their own.
+
+Timeline: the relay counts its ticks on the sides' clock. ``--start-at T`` is the CLOCK_MONOTONIC time of
+scenario time 0, the sides' ``--start-at`` (default: the relay's own start). The relay steps at the grid points
+``T + k * period``, and each step takes its tick from the wall clock, ``k = floor((now - T) / period)``
+(:func:`relay_tick`), never from a count of its own steps: after an overrun the ticks in between are skipped
+(what arrived meanwhile is sent at the current tick, releases due meanwhile go out now), so the timeline does
+not drift, and a relay restarted with the same ``T`` picks up at the right tick (:func:`serve`). A frame that
+reaches the relay in ``((k - 1) * period, k * period]`` of scenario time is sent at tick ``k``, so a fault
+window ``[at_s, at_s + duration_s)`` (edges rounded to whole relay periods, like delays) impairs the frames that
+reach the relay in that span of scenario time, give or take one period (the frames' transport latency on one
+host is well under a period). Before ``T`` the relay forwards nothing (the sides send nothing before their
+tick 0); frames that arrive early are sent at tick 0.
+
 Run-time control: the relay answers Zenoh queries on ``teleop/<session>/link/config``. A query without payload
-returns the current parameters of both directions as JSON; a query whose payload is a JSON object such as
-``{"to_slave": {"delay_ms": 50, "loss_prob": 0.1}}`` changes them (validated like the scenario file; frames in
-flight keep their schedule) and returns the new parameters, or an error naming the bad key.
+returns the current parameters of both directions as JSON (each with its ``faults`` timeline, the indices of
+the faults ``active_faults`` at the relay's last ``tick``, and the ``counters``); a query whose payload is a
+JSON object such as ``{"to_slave": {"delay_ms": 50, "loss_prob": 0.1}}`` changes them (validated like the
+scenario file; frames in flight keep their schedule) and returns the new parameters, or an error naming the bad
+key. A change updates the keys it names and keeps the others, the fault timeline included; a ``faults`` list
+replaces the direction's timeline (``[]`` removes it), its windows in scenario time as in the scenario file.
 ``teleop link get|set`` wraps these queries.
 
 Secure profile (``--secure DIR``, see :mod:`link.secure`): the relay runs with the ``link`` certificate over
@@ -19,9 +40,9 @@ a side's signed frames, only delay or drop them.
 
 Exchange rate: Zenoh costs about 35-40 us of CPU per message sent or received on a 2-vCPU machine, so a relay
 forwarding 2 x 10 kHz does not fit there. The relay therefore steps at its own, lower rate (``--period-ms``,
-default 1 ms): delays are counted in relay ticks (rounded to whole periods), and what arrives within one
-period is forwarded together. Pair it with ``--exchange-every`` on the sides (e.g. 4: 2.5 kHz) on small
-machines, or use the inline placement (the default), which costs nothing extra.
+default 1 ms): delays and fault windows are counted in relay ticks (rounded to whole periods), and what arrives
+within one period is forwarded together. Pair it with ``--exchange-every`` on the sides (e.g. 4: 2.5 kHz) on
+small machines, or use the inline placement (the default), which costs nothing extra.
 """
 
 from __future__ import annotations
@@ -45,12 +66,17 @@ def build_parser() -> argparse.ArgumentParser:
         prog="teleop-link",
         description="The emulated lossy, delayed link as a relay process between the master and the slave "
                     "(for machines with cores to spare, and for changing impairments while running). It applies "
-                    "the scenario's to_slave and to_master link models to the frames it forwards.",
+                    "the scenario's to_slave and to_master link models, with the scenario's scripted link faults "
+                    "([[faults]]: outage, burst_loss, jitter, duplicate, delay), to the frames it forwards, on the "
+                    "sides' timeline (--start-at).",
         epilog="On a 2-vCPU machine the relay cannot forward 2 x 10 kHz (Zenoh costs ~35-40 us of CPU per "
                "message there): it steps every --period-ms (default 1 ms) and the sides should publish at a "
                "lower rate (--exchange-every 4 on both). Run-time control: 'teleop link get' / 'teleop link set "
-               "to_slave.delay_ms=50'.")
-    p.add_argument("--scenario", metavar="FILE.toml", help="scenario file (its to_slave / to_master links are used)")
+               "to_slave.delay_ms=50' (a change keeps the fault timeline unless it gives a faults list). Give "
+               "the relay the sides' --start-at, so that a fault at at_s hits the frames sent around scenario "
+               "time at_s.")
+    p.add_argument("--scenario", metavar="FILE.toml",
+                   help="scenario file (its to_slave / to_master links and its link faults are used)")
     p.add_argument("--set", dest="overrides", metavar="KEY=VALUE", action="append", default=[],
                    help="override a scenario key (repeatable)")
     p.add_argument("--session", default="default", help="session name in the key expressions (default: default)")
@@ -65,35 +91,111 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--period-ms", type=float, default=1.0, help="relay step period in ms (default 1)")
     p.add_argument("--exchange-every", type=int, default=None,
                    help="accepted for symmetry with the sides (the relay forwards whatever arrives)")
-    p.add_argument("--duration-s", type=float, default=None, help="stop after this many seconds (default: run "
-                                                                   "until SIGINT/SIGTERM)")
+    p.add_argument("--start-at", type=float, default=None, metavar="MONOTONIC_S",
+                   help="CLOCK_MONOTONIC time (s) of scenario time 0, the sides' --start-at: relay ticks and "
+                        "fault windows count from it, on the wall clock (default: the relay's own start). A "
+                        "time in the past is fine (a restarted relay picks up at the current tick)")
+    p.add_argument("--duration-s", type=float, default=None, help="stop after this many seconds from the relay's "
+                                                                   "start (default: run until SIGINT/SIGTERM)")
     p.add_argument("--seed", type=int, default=None, help="seed of the link's random numbers (default: scenario's)")
     return p
 
 
-class Relay:
-    """The relay's state: one link model per direction, and the counters."""
+#: the tolerance (in periods) of :func:`relay_tick`: a time within a nanosecond (at 1 ms) of a grid point is on it
+_TICK_EPS = 1e-6
+#: a --start-at further ahead than this is taken for a mistake (e.g. a time.time() value, not CLOCK_MONOTONIC)
+MAX_START_AHEAD_S = 3600.0
 
-    def __init__(self, to_slave: LinkParams, to_master: LinkParams, period_s: float, seed: int = 0):
+
+def relay_tick(now_s: float, start_s: float, period_s: float) -> int:
+    """The relay tick of CLOCK_MONOTONIC time ``now_s``: ``floor((now_s - start_s) / period_s)`` for scenario
+    time 0 at ``start_s`` (negative before it), a grid point counting as the tick it starts."""
+    return math.floor((now_s - start_s) / period_s + _TICK_EPS)
+
+
+def check_start_at(start_at: float | None, now_s: float) -> None:
+    """ConfigError unless ``start_at`` (``--start-at``) is None or a plausible CLOCK_MONOTONIC time."""
+    if start_at is None:
+        return
+    if not math.isfinite(start_at) or start_at < 0:
+        raise ConfigError(f"--start-at: must be a CLOCK_MONOTONIC time in seconds (finite, >= 0), got {start_at!r}")
+    if start_at - now_s > MAX_START_AHEAD_S:
+        raise ConfigError(f"--start-at: {start_at!r} is {start_at - now_s:.0f} s ahead of CLOCK_MONOTONIC "
+                          f"(now {now_s:.3f} s); expected the sides' start instant (time.monotonic(), "
+                          f"not time.time())")
+
+
+class Relay:
+    """The relay's state: one link model per direction (fault timeline included), and the counters.
+
+    ``start_s`` is the CLOCK_MONOTONIC time of scenario time 0 (:meth:`tick_at`); ``tick`` the last tick
+    stepped (None before the first step)."""
+
+    def __init__(self, to_slave: LinkParams, to_master: LinkParams, period_s: float, seed: int = 0,
+                 start_s: float = 0.0):
         self.period_s = period_s
-        self.params = {"to_slave": dataclasses.replace(to_slave, dt_s=period_s),
-                       "to_master": dataclasses.replace(to_master, dt_s=period_s)}
+        self.start_s = start_s
+        self.tick: int | None = None
+        self.params = {"to_slave": self._own(to_slave, "to_slave"), "to_master": self._own(to_master, "to_master")}
         self.links = {"to_slave": Link(self.params["to_slave"], seed=2 * seed),
                       "to_master": Link(self.params["to_master"], seed=2 * seed + 1)}
         self.lock = threading.Lock()
 
+    @classmethod
+    def from_scenario(cls, sc, period_s: float, seed: int | None = None, start_s: float = 0.0) -> "Relay":
+        """The relay of a :class:`link.scenario.BilateralScenario`: each direction's link with the scenario's
+        link faults for it (:meth:`~link.scenario.BilateralScenario.link_params`); ``seed`` default the
+        scenario's."""
+        return cls(sc.link_params("to_slave"), sc.link_params("to_master"), period_s,
+                   sc.seed if seed is None else seed, start_s)
+
+    def _own(self, p: LinkParams, where: str) -> LinkParams:
+        """``p`` stepped at the relay's period (its delays and fault windows counted in relay ticks)."""
+        try:
+            return dataclasses.replace(p, dt_s=self.period_s)
+        except ConfigError as e:
+            raise ConfigError(f"{where}: at the relay period {self.period_s * 1e3:g} ms: {e}") from None
+
+    def tick_at(self, now_s: float) -> int:
+        """The relay tick of CLOCK_MONOTONIC time ``now_s`` (:func:`relay_tick`; negative before the start)."""
+        return relay_tick(now_s, self.start_s, self.period_s)
+
+    def _active(self, p: LinkParams) -> list[int]:
+        if self.tick is None:
+            return []
+        out = []
+        for i, f in enumerate(p.faults):
+            a, b = f.ticks(p.dt_s)
+            if a <= self.tick < b:
+                out.append(i)
+        return out
+
     def describe(self) -> dict:
         with self.lock:
-            return {name: {**to_dict(p), "counters": self.links[name].counters()} for name, p in self.params.items()}
+            return {name: {**to_dict(p), "active_faults": self._active(p), "tick": self.tick,
+                           "counters": self.links[name].counters()} for name, p in self.params.items()}
 
     def update(self, change: dict) -> dict:
+        """Apply a run-time change (``{"to_slave": {"delay_ms": 50}}``): the keys given replace the current
+        ones, the others (the fault timeline included) stay; returns :meth:`describe`. ConfigError on a bad
+        change, which then changes nothing."""
         if not isinstance(change, dict):
             raise ConfigError("link config: expected a JSON object like {\"to_slave\": {\"delay_ms\": 50}}")
         new = {}
         for name, part in change.items():
             if name not in self.params:
                 raise ConfigError(f"link config: unknown direction {name!r} (known: to_slave, to_master)")
-            new[name] = dataclasses.replace(merge(self.params[name], part, where=name), dt_s=self.period_s)
+            if not isinstance(part, dict):
+                raise ConfigError(f"link config: {name}: expected a JSON object of link parameters, got {part!r}")
+            ro = sorted(set(part) & {"counters", "active_faults", "tick"})
+            if ro:
+                raise ConfigError(f"link config: {name}.{ro[0]}: read-only (reported by the relay, not a parameter)")
+            if "dt_s" in part:
+                dt = part["dt_s"]
+                if isinstance(dt, bool) or not isinstance(dt, (int, float)) or abs(dt - self.period_s) > 1e-12:
+                    raise ConfigError(f"link config: {name}.dt_s: fixed at the relay period "
+                                      f"({self.period_s!r} s, --period-ms), got {dt!r}")
+            new[name] = self._own(merge(self.params[name], part, where=name), name)
         with self.lock:
             for name, p in new.items():
                 self.params[name] = p
@@ -101,8 +203,36 @@ class Relay:
         return self.describe()
 
     def step(self, name: str, frames: list, tick: int) -> list:
+        """Send ``frames`` in direction ``name`` at relay ``tick`` (non-decreasing) and return what is released."""
         with self.lock:
+            if self.tick is None or tick > self.tick:
+                self.tick = tick
             return self.links[name].step(frames, tick)
+
+
+def serve(relay: Relay, take, put, stop, until: float | None = None, clock=time.monotonic,
+          sleep=time.sleep) -> None:
+    """The relay's loop, until ``stop.is_set()`` or CLOCK_MONOTONIC time ``until``: at each grid point
+    ``relay.start_s + k * period`` take what arrived (``take() -> {direction: [frames]}``), send it through the
+    direction's link at tick ``k`` = :meth:`Relay.tick_at` of the wall clock, and hand what the links release to
+    ``put(direction, frame)``. A frame reaching the relay in ``((k - 1) * period, k * period]`` of scenario time is
+    thus sent at tick ``k``. After an overrun the loop goes on at the current grid point (the ticks in between
+    are skipped, nothing is lost), so its ticks stay on the sides' timeline. Before ``relay.start_s`` it only
+    waits. ``clock`` and ``sleep`` are ``time.monotonic`` and ``time.sleep`` (replaceable in tests)."""
+    while not stop.is_set():
+        now = clock()
+        if until is not None and now >= until:
+            break
+        tick = relay.tick_at(now)
+        if tick < 0:      # before scenario time 0: the sides send nothing yet; what arrives waits for tick 0
+            sleep(min(0.05, relay.start_s - now))
+            continue
+        for name, frames in take().items():
+            for f in relay.step(name, frames, tick):
+                put(name, f)
+        delay = relay.start_s + (tick + 1) * relay.period_s - clock()
+        if delay > 0:
+            sleep(delay)
 
 
 def main(argv=None) -> int:
@@ -127,12 +257,15 @@ def _run(args) -> int:
     sc = apply_overrides(sc, args.overrides)
     if not (args.period_ms > 0 and math.isfinite(args.period_ms)):
         raise ConfigError(f"--period-ms: must be a positive number of ms, got {args.period_ms}")
+    if args.period_ms > 1000.0:
+        raise ConfigError(f"--period-ms: must be <= 1000 ms (the link model's longest tick), got {args.period_ms:g}")
     if args.duration_s is not None and not (args.duration_s > 0 and math.isfinite(args.duration_s)):
         raise ConfigError(f"--duration-s: must be a positive number of seconds, got {args.duration_s!r}")
     if args.exchange_every is not None and args.exchange_every < 1:
         raise ConfigError(f"--exchange-every: must be >= 1, got {args.exchange_every}")
+    check_start_at(args.start_at, time.monotonic())
     period = args.period_ms * 1e-3
-    relay = Relay(sc.to_slave, sc.to_master, period, sc.seed if args.seed is None else args.seed)
+    relay = Relay.from_scenario(sc, period, args.seed)     # the scenario's link faults included
     listen = tuple(args.listen) or (("tls" if args.secure else "tcp") + "/127.0.0.1:7448",)
     secure_extra, _ = load_secure(args.secure, "link", args.session, listen, tuple(args.connect))
     zconf, warnings = build_zenoh_config(ZenohEndpointConfig(listen=listen, connect=tuple(args.connect),
@@ -174,28 +307,23 @@ def _run(args) -> int:
     stop = threading.Event()
     signal.signal(signal.SIGINT, lambda *a: stop.set())
     signal.signal(signal.SIGTERM, lambda *a: stop.set())
-    print(f"teleop-link: relaying session {args.session!r} every {args.period_ms:g} ms"
-          f"{' (secure)' if args.secure else ''}; control queries on {cfg_key}", flush=True)
     t0 = time.monotonic()
-    tick = 0
-    next_t = t0
+    relay.start_s = t0 if args.start_at is None else args.start_at
+    n_faults = {n: len(p.faults) for n, p in relay.params.items()}
+    print(f"teleop-link: relaying session {args.session!r} every {args.period_ms:g} ms"
+          f"{' (secure)' if args.secure else ''}; control queries on {cfg_key}; scenario time 0 at monotonic "
+          f"{relay.start_s:.6f} s ({relay.start_s - t0:+.3f} s from now); scripted link faults: to_slave "
+          f"{n_faults['to_slave']}, to_master {n_faults['to_master']}", flush=True)
+
+    def take() -> dict:
+        with ilock:
+            batch = {n: inbox[n] for n in inbox}
+            inbox["to_slave"], inbox["to_master"] = [], []
+        return batch
+
     try:
-        while not stop.is_set():
-            if args.duration_s is not None and time.monotonic() - t0 >= args.duration_s:
-                break
-            with ilock:
-                batch = {n: inbox[n] for n in inbox}
-                inbox["to_slave"], inbox["to_master"] = [], []
-            for name, frames in batch.items():
-                for f in relay.step(name, frames, tick):
-                    pubs[name].put(f)
-            tick += 1
-            next_t += period
-            delay = next_t - time.monotonic()
-            if delay > 0:
-                time.sleep(delay)
-            else:
-                next_t = time.monotonic()
+        serve(relay, take, lambda name, f: pubs[name].put(f), stop,
+              until=None if args.duration_s is None else t0 + args.duration_s)
     finally:
         queryable.undeclare()
         for s in subs:
@@ -222,7 +350,12 @@ def query_config(session_name: str, connect: tuple[str, ...], change: dict | Non
     zconf, _ = build_zenoh_config(ZenohEndpointConfig(listen=(), connect=tuple(connect)), secure_extra)
     s = zenoh.open(zconf)
     try:
-        time.sleep(0.3)  # let the session connect
+        # wait for the connection (a TLS handshake on a loaded machine takes a second or more), then a moment
+        # for the relay's queryable to be declared to this session
+        t_end = time.monotonic() + timeout_s
+        while not list(s.info.peers_zid()) and not list(s.info.routers_zid()) and time.monotonic() < t_end:
+            time.sleep(0.02)
+        time.sleep(0.1)
         kwargs = {"payload": json.dumps(change)} if change is not None else {}
         for r in s.get(f"teleop/{session_name}/link/config", timeout=timeout_s, **kwargs):
             if r.ok is not None:

@@ -447,14 +447,26 @@ COMMANDS: list[Callable[[argparse._SubParsersAction], None]] = [_add_experiment,
 #: One module per line.
 COMMAND_MODULES: list[str] = [
     "teleop.estop",
+    "teleop.linkctl",
     "teleop.pki",
     "experiments.faults",
 ]
 
 
+class _FormattedSubparsers:
+    """``sub`` whose ``add_parser`` gives each module's command this CLI's help formatter (examples kept)."""
+
+    def __init__(self, sub) -> None:
+        self._sub = sub
+
+    def add_parser(self, *args, **kwargs):
+        kwargs.setdefault("formatter_class", _Formatter)
+        return self._sub.add_parser(*args, **kwargs)
+
+
 def _add_module_commands(sub) -> None:
     for name in COMMAND_MODULES:
-        importlib.import_module(name).add_command(sub)
+        importlib.import_module(name).add_command(_FormattedSubparsers(sub))
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -261,6 +261,10 @@ def test_secure_relay_forwards_and_answers_control_queries_only_from_the_operato
                         log=tmp_path / "relay.log")
     mp = procs.start_side("master", tmp_path / "master", session, connect=ep_r, **kw)
     time.sleep(max(0.0, start_at - time.monotonic()))
+    t_end = time.monotonic() + 30.0       # a loaded machine: the relay may still be opening its Zenoh session
+    while "teleop-link: relaying" not in (tmp_path / "relay.log").read_text() and time.monotonic() < t_end:
+        assert relay.poll() is None, (tmp_path / "relay.log").read_text()
+        time.sleep(0.05)
     reply = query_config(session, (ep_r,), secure=str(secure_dir), timeout_s=3.0)
     assert set(reply) == {"to_slave", "to_master"}, reply
     changed = query_config(session, (ep_r,), {"to_slave": {"delay_ms": 7.0}}, secure=str(secure_dir),
