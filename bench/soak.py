@@ -47,9 +47,9 @@ run with the per-minute wander seen on this VM resolves about +-0.16 pp/min -- t
 common honest answer); a run shorter than 4 full minutes has no trend and is not judged on it. Both sides
 must end with ``ticks_run == ticks_logged``. The former criterion (last minute <= second minute + 1 pp) is still
 computed and printed, not part of the goal: two single minutes of a series that wanders by 1.5 pp decide it. The
-telemetry children's RSS slope is reported beside it, not part of the goal: with ``--rerun save`` the Rerun
-SDK's recording stream in the child grew ~1-2 MB/min in every run measured (a child that only writes the tick
-log stayed flat: 47 MB, -0.03 MB/min over 2 minutes); it never touches the loop.
+telemetry children's RSS slope has the same goal (|slope| <= 0.5 MB/min). It used to grow ~1 MB/min with
+``--rerun save``: rerun's file sink keeps an index entry per chunk written until the file closes; the sink now
+starts a new .rrd segment every ``common.runtime.recorder.SEGMENT_S`` (120 s), which bounds it (see that module).
 
 Run it alone: ``python -m bench.soak --duration-s 600`` (``--keep`` keeps the run folder, ``--out DIR`` puts it
 there, ``--json FILE`` writes the result with every sample interval's figures); in ``make bench``
@@ -820,7 +820,7 @@ def _summarise(out: Path, duration_s: float, sample_s: float, procs: dict, sampl
                    "sides": sides, "flat_memory": flat, "flat_memory_telemetry": flat_children,
                    "steady_misses": steady, "steady_misses_old_criterion": steady_old,
                    "trend_goal_pp_per_min": TREND_GOAL_PP_PER_MIN, "every_tick_logged": complete,
-                   "meets_floor": bool(flat and steady is not False and complete),
+                   "meets_floor": bool(flat and flat_children and steady is not False and complete),
                    "loadavg_end": list(os.getloadavg())}, 6)
 
 

@@ -148,7 +148,7 @@ def main(role: str, build_side: Callable, scenario_cls: type, argv=None) -> int:
 
 def _run(role, build_side, scenario_cls, args) -> int:
     from common.runtime.clock import CpuPlan, RealtimeClock, cpu_plan, gc_freeze_after_setup, realtime_setup
-    from common.runtime.recorder import TelemetryProcess
+    from common.runtime.recorder import TelemetryProcess, rrd_segments
     from link.transport import ZenohEndpointConfig, ZenohTransport, build_zenoh_config, keys
 
     sc = load_scenario(scenario_cls, args.scenario, args.overrides)
@@ -292,7 +292,8 @@ def _run(role, build_side, scenario_cls, args) -> int:
             "end_tick": k, "ticks_held": state["held_n"], "ticks_planned": n_ticks,
             "deadline_miss_ratio": cstats.get("miss_fraction"), "clock": cstats,
             "transport": transport.counters() if hasattr(transport, "counters") else None,
-            "rerun": {"mode": mode, "file": path, "telemetry": tstats},
+            "rerun": {"mode": mode, "file": path, "files": rrd_segments(path) if mode == "save" and path else [],
+                      "telemetry": tstats},
             "recorder_dropped": tstats.get("dropped"),
             "commit": git_commit(), "versions": versions(),
         })

@@ -337,7 +337,7 @@ def _report(out: Path, procs: dict, rc: dict, quiet: bool) -> int:
                   f" stable {metrics['stable']}")
         rrds = sorted(str(p) for p in out.rglob("*.rrd"))
         if rrds:
-            print("Rerun recordings (open both together: rerun " + " ".join(rrds) + ")")
+            print("Rerun recordings (open all together: rerun " + " ".join(rrds) + ")")
         print(f"exit codes: master {rc.get('master')}, slave {rc.get('slave')}")
         print(f"run folder: {out}")
     ok = all(v == 0 for v in rc.values()) and all(sums.values())

@@ -231,7 +231,12 @@ def test_summarise_and_table_on_a_synthetic_run(tmp_path):
         (tmp_path / role).mkdir()
         (tmp_path / role / "summary.json").write_text(json.dumps({"ticks_run": 6_000_000, "ticks_logged": 6_000_000}))
         procs[role] = SimpleNamespace(returncode=0)
-    samples = {r: [(t, 280.0) for t in np.arange(0, 600, 5.0)] for r in procs}
+    names = [*procs, *(f"{r}-telemetry" for r in procs)]
+    samples = {n: [(t, 280.0) for t in np.arange(0, 600, 5.0)] for n in names}
+    # a telemetry child growing 1 MB/min fails the memory goal as a side would
+    growing = dict(samples, **{"slave-telemetry": [(t, 120.0 + t / 60.0) for t in np.arange(0, 600, 5.0)]})
+    g = S._summarise(tmp_path, 600.0, 5.0, procs, growing, bins, fine, intervals, {"master": 0, "slave": 1})
+    assert g["flat_memory"] is True and g["flat_memory_telemetry"] is False and g["meets_floor"] is False
     r = S._summarise(tmp_path, 600.0, 5.0, procs, samples, bins, fine, intervals, {"master": 0, "slave": 1})
     json.dumps(r, allow_nan=False)
     m = r["misses"]["master"]

@@ -14,6 +14,18 @@ Master and slave are separate processes with separate ``RerunSink``s created wit
 ``app_id``: a viewer they both connect to shows them as one recording; saved to two .rrd files, opening both
 files in one viewer (``rerun a.rrd b.rrd``) merges them the same way.
 
+Saved recordings are split into segments of ``segment_s`` (default ``SEGMENT_S`` = 120 s): ``master.rrd`` holds
+the first, ``master-001.rrd``, ``master-002.rrd`` ... the next ones (the sink's recording stream is saved to the
+next file at the first send after ``segment_s``; rerun closes the previous file with its footer). Every segment is
+a complete .rrd of the same recording (same ``recording_id``; its own store info, the entities' static series
+styles and, if one was sent, the blueprint) that ``rerun rrd verify`` accepts; open all of a run's files together
+(``rerun runs/demo-…/*/*.rrd``) to see the whole recording; ``rrd_segments(path)`` lists one side's files.
+Why: rerun's file sink keeps an index entry (the footer's manifest) in memory for every chunk it has written
+until the file is closed, ~360 bytes per chunk (measured): 12 chunks per send, 4 sends a second, ~1 MB/min for as
+long as the file is open. Without the footer (``save(write_footer=False)``) memory stays flat, but rerun 0.41's
+``rrd verify`` rejects such a file and readers that need the manifest lose random access. Closing the file every
+``segment_s`` bounds that index to one segment's chunks (~2 MB at 120 s).
+
 Where to send from: a ``send`` of 0.25 s (2500 rows x 12 channels) costs milliseconds of Python and Rust time
 (measured 2-13 ms on a loaded 2-vCPU machine, 30 ms for the first), tens of 100 us periods. Inline in the loop
 thread it skips those ticks; from another thread of the same process it competes for the GIL. ``TelemetryProcess``
@@ -45,7 +57,10 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["Recorder", "RerunSink", "TelemetryProcess"]
+__all__ = ["Recorder", "RerunSink", "TelemetryProcess", "rrd_segments", "SEGMENT_S"]
+
+#: Saved recordings start a new .rrd file (segment) every this many seconds (see the module docstring).
+SEGMENT_S = 120.0
 
 _log = logging.getLogger(__name__)
 
@@ -123,6 +138,24 @@ _PALETTE = {
 _MODES = ("spawn", "connect", "save", "off")
 
 
+def _segment_path(path: str, index: int) -> str:
+    """Segment ``index`` of the recording saved at ``path``: 0 is ``path`` itself, then ``<stem>-001<suffix>`` ..."""
+    if index == 0:
+        return path
+    p = Path(path)
+    return str(p.with_name(f"{p.stem}-{index:03d}{p.suffix}"))
+
+
+def rrd_segments(path: str | os.PathLike) -> list[str]:
+    """The existing segment files of the recording saved at ``path`` (``path`` first, then in segment order)."""
+    out = []
+    k = 0
+    while Path(_segment_path(str(path), k)).exists():
+        out.append(_segment_path(str(path), k))
+        k += 1
+    return out
+
+
 def _has_display() -> bool:
     return bool(os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY"))
 
@@ -149,6 +182,11 @@ class RerunSink:
     or ``"off"``. A sink that cannot be set up also falls back to ``"off"`` with a warning. ``mode`` tells what
     the sink actually does; ``warnings`` lists every problem; ``errors`` counts failed sends.
 
+    ``"save"`` starts a new segment file every ``segment_s`` seconds (at the first ``send`` after that; ``None``
+    or 0: one file for the whole run, whose footer index then grows ~1 MB/min, see the module docstring).
+    ``path`` is the first segment's file, ``paths`` lists every segment written so far. A segment that cannot be
+    opened is warned about once and the sink keeps writing the current file (it retries a segment later).
+
     In ``"connect"`` mode nothing fails while the viewer is unreachable: rerun buffers, and ``close()`` then takes
     ``flush_timeout_s`` plus rerun's own 5 s final connection attempt before dropping the data (counted once).
     """
@@ -164,6 +202,7 @@ class RerunSink:
         *,
         spawn_port: int = 9876,
         flush_timeout_s: float = 2.0,
+        segment_s: float | None = SEGMENT_S,
     ) -> None:
         if mode not in _MODES:
             raise ValueError(f"mode must be one of {_MODES}, got {mode!r}")
@@ -179,6 +218,14 @@ class RerunSink:
         self.batches_sent = 0
         self.rows_sent = 0
         self._flush_timeout_s = float(flush_timeout_s)
+        self._segment_s = float(segment_s) if segment_s else 0.0
+        if self._segment_s < 0:
+            raise ValueError(f"segment_s must be >= 0 or None, got {segment_s!r}")
+        self.paths: list[str] = []
+        self._seg_index = 0
+        self._seg_t0 = 0.0
+        self._seg_warned = False
+        self._blueprint_sides: tuple[str, ...] | None = None
         self._entities: dict[str, str] = {}
         self._rr = None
         self._rec = None
@@ -188,7 +235,7 @@ class RerunSink:
             import rerun as rr
 
             self._rr = rr
-            self._rec = rr.RecordingStream(application_id=self.app_id, recording_id=self.recording_id)
+            self._rec = self._new_stream()
             if mode == "spawn":
                 viewer = _find_viewer()
                 if not _has_display() or viewer is None:
@@ -209,6 +256,8 @@ class RerunSink:
                 target.parent.mkdir(parents=True, exist_ok=True)
                 self._rec.save(str(target))
                 self.path = str(target)
+                self.paths = [self.path]
+                self._seg_t0 = time.monotonic()
             self.mode = mode
             self._warm_up()
         except Exception as exc:  # noqa: BLE001 - telemetry never stops the node
@@ -217,6 +266,58 @@ class RerunSink:
             self.mode = "off"
 
     # -- helpers ---------------------------------------------------------------------------------------------
+    def _new_stream(self):
+        return self._rr.RecordingStream(application_id=self.app_id, recording_id=self.recording_id)
+
+    def _log_static(self, rec, channel: str, ent: str, colour_index: int) -> None:
+        palette = _PALETTE.get(self.side, _PALETTE["master"])
+        colour = palette[colour_index % len(palette)]
+        rec.log(ent, self._rr.SeriesLines(names=f"{self.side} {channel.strip('/')}", colors=[colour]),
+                static=True, strict=True)
+
+    def _close_stream(self, rec) -> None:
+        """Flush (bounded) and disconnect ``rec``; the file sink then writes its footer and closes the file."""
+        try:
+            rec.flush(timeout_sec=self._flush_timeout_s)
+        except Exception as exc:  # noqa: BLE001
+            self._failed("flush", exc)
+        try:
+            rec.disconnect()
+        except Exception as exc:  # noqa: BLE001
+            self._failed("disconnect", exc)
+
+    def _maybe_rotate(self) -> None:
+        """In ``"save"`` mode, start the next segment file once the current one is ``segment_s`` old."""
+        if not self._segment_s or self.mode != "save":
+            return
+        now = time.monotonic()
+        if now - self._seg_t0 < self._segment_s:
+            return
+        self._seg_t0 = now  # on failure: retry one segment period later, keep writing the current file
+        nxt = _segment_path(self.path, self._seg_index + 1)
+        # re-save the same RecordingStream to the next file: rerun swaps its file sink, the old one writes its
+        # footer and closes. (A fresh RecordingStream per segment kept ~0.3 MB per rotation, measured with
+        # ``bench.telemetry_mem --replay``: 2.1 MB over 6 rotations; re-saving: flat.)
+        rec = self._rec
+        try:
+            rec.flush(timeout_sec=self._flush_timeout_s)
+            rec.save(nxt)
+        except Exception as exc:  # noqa: BLE001 - telemetry never stops the loop; the old file stays open
+            if not self._seg_warned:
+                self._seg_warned = True
+                self._warn(f"new segment {nxt} failed ({exc.__class__.__name__}: {exc}); "
+                           f"still writing {self.paths[-1]}")
+            return
+        self._seg_index += 1
+        self.paths.append(nxt)
+        try:  # each segment is self-contained: the series styles (and the blueprint) again
+            for k, (channel, ent) in enumerate(self._entities.items()):
+                self._log_static(rec, channel, ent, k)
+            if self._blueprint_sides is not None:
+                rec.send_blueprint(self._blueprint(self._blueprint_sides))
+        except Exception as exc:  # noqa: BLE001
+            self._failed("segment set-up", exc)
+
     def _warn(self, msg: str) -> None:
         self.warnings.append(msg)
         _log.warning("RerunSink[%s]: %s", self.side, msg)
@@ -240,10 +341,7 @@ class RerunSink:
         ent = self._entities.get(channel)
         if ent is None:
             ent = f"/{self.side}/{channel.strip('/')}"
-            palette = _PALETTE.get(self.side, _PALETTE["master"])
-            colour = palette[len(self._entities) % len(palette)]
-            self._rec.log(ent, self._rr.SeriesLines(names=f"{self.side} {channel.strip('/')}", colors=[colour]),
-                          static=True, strict=True)
+            self._log_static(self._rec, channel, ent, len(self._entities))
             self._entities[channel] = ent
         return ent
 
@@ -260,6 +358,7 @@ class RerunSink:
         """
         if self._rec is None:
             return False
+        self._maybe_rotate()
         try:
             rr = self._rr
             ticks = np.asarray(ticks, dtype=np.int64)
@@ -289,41 +388,39 @@ class RerunSink:
         if self._rec is None:
             return False
         try:
-            import rerun.blueprint as rrb
-
-            def view(name: str, groups: Sequence[str]) -> rrb.TimeSeriesView:
-                return rrb.TimeSeriesView(
-                    name=name, origin="/", contents=[f"+ /{s}/{g}/**" for g in groups for s in sides]
-                )
-
-            blueprint = rrb.Blueprint(
-                rrb.Vertical(
-                    view("position", ["position"]),
-                    view("force", ["force"]),
-                    view("timing", ["timing", "link"]),
-                ),
-                rrb.TimePanel(timeline="time"),
-                collapse_panels=False,
-            )
-            self._rec.send_blueprint(blueprint)
+            sides = tuple(sides)
+            self._rec.send_blueprint(self._blueprint(sides))
+            self._blueprint_sides = sides  # every later segment gets it too
             return True
         except Exception as exc:  # noqa: BLE001
             self._failed("send_blueprint", exc)
             return False
+
+    @staticmethod
+    def _blueprint(sides: Sequence[str]):
+        import rerun.blueprint as rrb
+
+        def view(name: str, groups: Sequence[str]) -> rrb.TimeSeriesView:
+            return rrb.TimeSeriesView(
+                name=name, origin="/", contents=[f"+ /{s}/{g}/**" for g in groups for s in sides]
+            )
+
+        return rrb.Blueprint(
+            rrb.Vertical(
+                view("position", ["position"]),
+                view("force", ["force"]),
+                view("timing", ["timing", "link"]),
+            ),
+            rrb.TimePanel(timeline="time"),
+            collapse_panels=False,
+        )
 
     def close(self) -> None:
         """Flush (bounded by ``flush_timeout_s``) and disconnect; idempotent, never raises."""
         rec, self._rec = self._rec, None
         if rec is None:
             return
-        try:
-            rec.flush(timeout_sec=self._flush_timeout_s)
-        except Exception as exc:  # noqa: BLE001
-            self._failed("flush", exc)
-        try:
-            rec.disconnect()
-        except Exception as exc:  # noqa: BLE001
-            self._failed("disconnect", exc)
+        self._close_stream(rec)
         if self.errors:
             self._warn(f"{self.errors} telemetry call(s) failed in total")
 
@@ -365,7 +462,8 @@ class TelemetryProcess:
     if the child died, ``close()`` appends what is still in the ring itself (rows whose tick is above the log's
     last one: ticks must increase), cutting off a torn tail first. ``stats()`` then adds ``logged`` (rows in the
     log), ``log_errors`` (failed writes) and ``salvaged`` (rows the parent appended). ``sink`` may be
-    ``mode="off"``: the child then only logs (and never imports rerun).
+    ``mode="off"``: the child then only logs (and never imports rerun). A saved recording is split into segment
+    files every ``sink["segment_s"]`` (``RerunSink``; default ``SEGMENT_S``): ``rrd_segments(path)`` lists them.
     """
 
     def __init__(

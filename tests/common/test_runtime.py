@@ -402,6 +402,75 @@ def test_two_sinks_share_one_recording_id(rerun_env):
         assert f"/{other}/" not in out
 
 
+def _scalar_rows(printed: str) -> dict[str, int]:
+    """Rows of every temporal Scalars chunk per entity, from ``rerun rrd print -v``."""
+    import re
+
+    rows: dict[str, int] = {}
+    for m in re.finditer(r"with (\d+) rows .*? - (/\S+) - data columns: \[[^\]]*Scalars:scalars", printed):
+        rows[m.group(2)] = rows.get(m.group(2), 0) + int(m.group(1))
+    return rows
+
+
+def test_rerun_sink_splits_a_saved_recording_into_verified_segments_with_every_row(rerun_env):
+    """rerun's file sink keeps a footer entry per chunk in memory until the file closes: the sink closes its file
+    every segment_s and goes on in <stem>-001.rrd ...; every segment verifies, holds the recording id, the
+    entities' styles and the blueprint, and together they hold every row once."""
+    from common.runtime.recorder import rrd_segments
+
+    tmp_path, env = rerun_env
+    path = tmp_path / "master.rrd"
+    sink = RerunSink("rec-seg-1", "teleop_test", "master", "save", path=str(path), segment_s=0.2)
+    assert sink.send_blueprint()
+    for batch in _batches(6, 200):
+        assert sink.send(batch, batch["tick"], 1e-4)
+        time.sleep(0.12)
+    sink.close()
+    assert sink.errors == 0 and sink.warnings == [] and sink.rows_sent == 1200
+    assert sink.path == str(path) and len(sink.paths) >= 3
+    assert sink.paths[1] == str(tmp_path / "master-001.rrd")
+    assert rrd_segments(path) == sink.paths
+    verify = _rerun(env, "rrd", "verify", *sink.paths)
+    assert verify.returncode == 0, verify.stdout + verify.stderr
+    total: dict[str, int] = {}
+    for f in sink.paths:
+        printed = _rerun(env, "rrd", "print", "-v", f)
+        assert printed.returncode == 0, printed.stderr
+        out = printed.stdout
+        assert "rec-seg-1" in out and "Blueprint" in out
+        for name in CHANNELS:
+            assert f"/master/{name}@SeriesLines:names" in out, (f, name)
+        for ent, n in _scalar_rows(out).items():
+            total[ent] = total.get(ent, 0) + n
+    assert total == {f"/master/{name}": 1200 for name in CHANNELS}
+
+
+def test_rerun_sink_one_file_without_segments_and_a_failed_segment_keeps_the_file(rerun_env, monkeypatch):
+    import common.runtime.recorder as recorder_mod
+
+    tmp_path, env = rerun_env
+    one = RerunSink("rec-seg-2", "teleop_test", "slave", "save", path=str(tmp_path / "one.rrd"), segment_s=None)
+    for batch in _batches(3, 100):
+        assert one.send(batch, batch["tick"], 1e-4)
+        time.sleep(0.05)
+    one.close()
+    assert one.paths == [str(tmp_path / "one.rrd")] and not (tmp_path / "one-001.rrd").exists()
+
+    real = recorder_mod._segment_path
+    monkeypatch.setattr(recorder_mod, "_segment_path",
+                        lambda p, i: real(p, i) if i == 0 else str(tmp_path / "missing" / f"x-{i}.rrd"))
+    sink = RerunSink("rec-seg-3", "teleop_test", "slave", "save", path=str(tmp_path / "s.rrd"), segment_s=0.05)
+    for batch in _batches(4, 100):
+        assert sink.send(batch, batch["tick"], 1e-4)  # a segment that cannot be opened never fails a send
+        time.sleep(0.08)
+    sink.close()
+    assert sink.paths == [str(tmp_path / "s.rrd")] and sink.errors == 0
+    assert len([w for w in sink.warnings if "new segment" in w]) == 1  # warned once
+    assert _rerun(env, "rrd", "verify", str(tmp_path / "s.rrd")).returncode == 0
+    rows = _scalar_rows(_rerun(env, "rrd", "print", "-v", str(tmp_path / "s.rrd")).stdout)
+    assert rows == {f"/slave/{name}": 400 for name in CHANNELS}
+
+
 def test_rerun_sink_never_raises_into_the_loop(rerun_env):
     tmp_path, _ = rerun_env
     sink = RerunSink("rec-err", "teleop_test", "slave", "save", path=str(tmp_path / "s.rrd"))
@@ -452,6 +521,30 @@ def test_telemetry_process_sends_every_row_from_a_child(rerun_env):
     out = _rerun(env, "rrd", "print", "-v", str(path)).stdout
     assert "tp-rec" in out and "/slave/link/age_ms" in out
     assert tp.close() == final  # idempotent
+
+
+def test_telemetry_process_child_writes_segments_holding_every_row(rerun_env):
+    from common.runtime.recorder import rrd_segments
+
+    tmp_path, env = rerun_env
+    path = tmp_path / "master.rrd"
+    tp = TelemetryProcess(CHANNELS, 20_000, 1e-4, interval_s=0.05, recording_id="tp-seg", app_id="teleop_test",
+                          side="master", mode="save", path=str(path), segment_s=0.3)
+    vals = tuple(float(j) for j in range(len(CHANNELS)))
+    for k in range(12_000):
+        assert tp.record(k, vals)
+        if k % 1000 == 999:
+            time.sleep(0.1)
+    final = tp.close()
+    assert final["sent"] == 12_000 and final["errors"] == 0 and tp.warnings == []
+    files = rrd_segments(path)
+    assert len(files) >= 2
+    assert _rerun(env, "rrd", "verify", *files).returncode == 0
+    total: dict[str, int] = {}
+    for f in files:
+        for ent, n in _scalar_rows(_rerun(env, "rrd", "print", "-v", f).stdout).items():
+            total[ent] = total.get(ent, 0) + n
+    assert total == {f"/master/{name}": 12_000 for name in CHANNELS}
 
 
 def test_telemetry_process_drops_when_the_child_lags(rerun_env):
