@@ -64,11 +64,12 @@ def build_parser(role: str) -> argparse.ArgumentParser:
     p.add_argument("--set", dest="overrides", metavar="KEY=VALUE", action="append", default=[],
                    help="override one scenario key (repeatable); keys as in 'teleop sweep --keys'")
     p.add_argument("--listen", metavar="ENDPOINT", action="append", default=[],
-                   help="Zenoh endpoint to listen on, e.g. tcp/127.0.0.1:7447 (repeatable). Default: the slave "
-                        "listens on tcp/127.0.0.1:7447; the master listens on nothing")
+                   help="Zenoh endpoint to listen on, e.g. tcp/127.0.0.1:7447 (repeatable). Default (no --listen, "
+                        "--connect or --zenoh-config given): the slave listens on tcp/127.0.0.1:7447; the master "
+                        "listens on nothing")
     p.add_argument("--connect", metavar="ENDPOINT", action="append", default=[],
-                   help="Zenoh endpoint to connect to, e.g. tcp/HOST:7447 (repeatable). Default: the master "
-                        "connects to tcp/127.0.0.1:7447")
+                   help="Zenoh endpoint to connect to, e.g. tcp/HOST:7447 (repeatable). Default (no --listen, "
+                        "--connect or --zenoh-config given): the master connects to tcp/127.0.0.1:7447")
     p.add_argument("--zenoh-config", metavar="FILE", default="", help="a Zenoh JSON5 config file, loaded first")
     p.add_argument("--secure", metavar="DIR", default=None,
                    help="secure profile from 'teleop pki init DIR': mutual TLS with the role's certificate, "
@@ -166,8 +167,9 @@ def _run(role, build_side, scenario_cls, args) -> int:
     out = Path(args.out or f"runs/{role}-{time.strftime('%Y%m%d-%H%M%S')}")
     mode, url, path = _rerun_mode(args.rerun, out, role)
     default_ep = "tls/127.0.0.1:7447" if args.secure else "tcp/127.0.0.1:7447"
-    # the default endpoints apply only without a --zenoh-config file (the file's own lists are used otherwise)
-    use_default = not args.zenoh_config
+    # the default endpoints apply only when no endpoint is given at all: not with a --zenoh-config file (its own
+    # lists are used), nor with --listen or --connect (a master told to listen for a relay connects nowhere else)
+    use_default = not (args.zenoh_config or args.listen or args.connect)
     listen = tuple(args.listen) or ((default_ep,) if role == "slave" and use_default else ())
     connect = tuple(args.connect) or ((default_ep,) if role == "master" and use_default else ())
     zcfg = ZenohEndpointConfig(listen=listen, connect=connect, config_file=args.zenoh_config)

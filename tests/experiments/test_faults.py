@@ -240,10 +240,19 @@ def test_outage_fault_in_the_scenario_file_cuts_the_real_processes_inline_links(
                                                    "values": [0.0, 0.0, 1.25, 1.25]}}}})
     r = fault_procs.run_case(sc, fault, tmp_path / "case")
     assert r["status"] == "ran", r.get("reason")
+    dt = 1e-4
+    w0 = int(round(fault.at_s / dt))
     for name in ("master", "slave"):
         link = r["processes"][name]["inline_link"]
-        # 1 s of a 2.5 kHz stream dropped by the outage window (missed deadlines send fewer; generous bound)
-        assert 1000 <= link["dropped_outage"] <= 2600, (name, link)
+        # the inline link drops what this side *receives* in the window: 1 s of the peer's 2.5 kHz stream
+        # (missed deadlines send fewer; generous lower bound), plus what queued up while this side was stalled
+        # just before the window and was drained in it: at most the frames sent since the last tick it stepped
+        # before the window opened (seen: a 100 ms stall on a loaded machine, 2749 frames)
+        with np.load(tmp_path / "case" / name / "records.npz") as z:
+            tick, held = z["tick"], z["timing/held"]
+        stepped = tick[(tick < w0) & (held == 0)]
+        backlog = (w0 - int(stepped[-1])) // 4 + 1 if stepped.size else 0
+        assert 1000 <= link["dropped_outage"] <= 2500 + backlog + 25, (name, link, backlog)
         assert r["processes"][name]["safe_state_entries"] >= 1, name    # the outage (the start is not an entry)
     ev = F.evaluate(sc, fault, r["pieces"], None)
     assert ev["safe_entries"]["m"] >= 1 and ev["safe_entries"]["s"] >= 1, ev
