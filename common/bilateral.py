@@ -176,9 +176,19 @@ class TaskLaw:
     def new_state(self) -> TaskState:
         return TaskState(self.n)
 
-    def step(self, st: TaskState, x, f, u_applied_prev: float | None = None, age_ticks: float = 0.0) -> float:
+    def step(self, st: TaskState, x, f, u_applied_prev: float | None = None, age_ticks: float = 0.0,
+             v_limit: float = math.inf, r_dot: float = 0.0, v: float | None = None) -> float:
         """``x[i]``, ``f[i]``: positions and forces of every peer (own fresh, others as last received);
-        ``age_ticks``: how old the oldest peer data is (ticks since it was sent)."""
+        ``age_ticks``: how old the oldest peer data is (ticks since it was sent).
+
+        ``v_limit`` (a slave peer's speed limit, its units/s; beyond the thesis, default none): this peer's
+        position task slides on a velocity-capped manifold, as :class:`common.smc.SMPC` does. Its task error
+        ``e = x_me - alpha x_0`` has ``sigma = C e + e_dot = x_me_dot - (alpha x_0_dot - C e)``: the manifold
+        asks the slave to move at ``alpha x_0_dot - C e``, and clipping ``sigma`` to ``[v - v_limit,
+        v + v_limit]`` (``v`` the slave's velocity; None: ``e_dot + r_dot``, ``r_dot`` the rate of
+        ``alpha x_0``) caps that at ``v_limit``. The clip is continuous and acts in this peer's own update only
+        (the limit is the slave's, whatever its peers compute); with ``v_limit`` infinite the law is unchanged
+        bit for bit."""
         n, a, dt = self.n, self.a, self.dt
         c, dx = self.c, self.d_x
         if self.age_scale_ticks > 0.0:
@@ -195,6 +205,12 @@ class TaskLaw:
             de = a * st.dex[i - 1] + (1.0 - a) * (e - st.ex[i - 1]) / dt
             st.ex[i - 1], st.dex[i - 1] = e, de
             sig[i - 1] = c * e + de
+            if i == self.me and v_limit != math.inf:
+                v_dev = de + r_dot if v is None else v
+                if sig[i - 1] > v_dev + v_limit:
+                    sig[i - 1] = v_dev + v_limit
+                elif sig[i - 1] < v_dev - v_limit:
+                    sig[i - 1] = v_dev - v_limit
         fs = f[0]
         for j in range(1, n):
             fs += self.betas[j] * f[j]

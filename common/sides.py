@@ -118,11 +118,12 @@ class SlaveParams(Params):
     velocity_limit_ramp_s: float = param(0.1, unit="s", help="with a velocity limit: the time the limited "
                                          "reference takes to reach it from rest (its acceleration limit is "
                                          "velocity limit / this)", min=0.0, min_exclusive=True)
-    velocity_limit_device: bool = param(True, help="re40 with a velocity limit, architectures a and b: the "
-                                        "slave's SMPC also caps its sliding manifold's velocity "
-                                        "(common.smc.SMPC v_limit), so the device, not only its reference, "
-                                        "stays near the limit (false: the reference alone is limited; the PEA "
-                                        "and architecture c always limit the reference alone)")
+    velocity_limit_device: bool = param(True, help="re40 with a velocity limit: the slave's SMPC (a, b) or "
+                                        "task law's position task (c) also caps its sliding manifold's "
+                                        "velocity (common.smc.SMPC v_limit, common.bilateral.TaskLaw), so the "
+                                        "device, not only its reference, stays near the limit (false: the "
+                                        "reference alone is limited; the PEA always limits the reference "
+                                        "alone)")
     speed_observer_rad_s: float = param(50.0, unit="rad/s", help="re40, with a velocity limit on the device: "
                                         "bandwidth of the velocity observer (common.observers.SpeedObserver) the cap "
                                         "acts on (0 = the encoder's filtered difference instead)", min=0.0)

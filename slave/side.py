@@ -23,10 +23,11 @@ clamped into the workspace, and moving at most at ``velocity_limit`` with an acc
 limited reference is handed to the law as ``x_m = r / alpha``; when no limit binds, ``x_m`` is passed on
 unchanged (bit for bit). The slave itself then stays within the workspace up to its tracking overshoot. The
 reference's limit alone let the RE-40 overshoot it (1.25x-1.77x: its position loop limit-cycles on the encoder's
-counts), so in architectures a and b the RE-40's SMPC also caps its sliding manifold's velocity
-(``common.smc.SMPC`` ``v_limit``; ``SlaveParams.velocity_limit_device``), acting on the velocity of
-:class:`common.observers.SpeedObserver` (the encoder's filtered difference hides the motion at low speed), in position mode only
-(the hybrid reflex stays uncapped). The PEA and architecture c limit the reference alone.
+counts), so the RE-40's law also caps its sliding manifold's velocity (architectures a and b: the SMPC's
+``v_limit``, in position mode only, the hybrid reflex stays uncapped; c: the task law's position task, in the
+slave's own update; ``SlaveParams.velocity_limit_device``), acting on the velocity of
+:class:`common.observers.SpeedObserver` (the encoder's filtered difference hides the motion at low speed). The
+PEA limits the reference alone.
 tests/link/test_limits.py states and checks the bounds.
 
 PEA gains (copied from ``experiments/pea_presets.py`` and ``experiments/ch4.py``, which are tuned on the same
@@ -123,12 +124,12 @@ class SlaveSide:
                                           mp.torque_constant_nm_per_a, dt_s)
             self.obs_state = ObserverState()
             pos_law, hyb_law = p.position_law, p.hybrid
-        # the velocity limit on the device itself (RE-40, a and b): the SMPC's velocity-capped manifold, acting
-        # on the observed velocity (or, without the observer, on r_dot - e_dot). Not on the PEA: its SMPC is
+        # the velocity limit on the device itself (RE-40): the SMPC's (a, b) or the task law's (c) velocity-capped
+        # manifold, acting on the observed velocity (or, without the observer, on the error's rate). Not on the PEA: its SMPC is
         # an integral law on a stiffness-dominated plant (THESIS-NOTES), whose sigma is no velocity error (to
         # move at v it needs sigma ~ 9 v), so a capped sigma stalls it near 0.1x the limit; its tracking is
         # tight enough that the limited reference bounds it (tests/link/test_limits.py).
-        v_lim = (p.reference_limits()[2] if p.velocity_limit_device and arch in ("a", "b") and not self.pea
+        v_lim = (p.reference_limits()[2] if p.velocity_limit_device and arch in ("a", "b", "c") and not self.pea
                  else math.inf)
         self.v_cap = v_lim
         self.speed_obs = None
@@ -223,7 +224,11 @@ class SlaveSide:
         else:
             fm = peer.force if peer is not None else 0.0
             age = tick - peer.sent_tick if peer is not None else 0
-            u = self.law.step(self.law_state, [xm, x_meas], [fm, f_hat], None, age)
+            if self.v_cap == math.inf:
+                u = self.law.step(self.law_state, [xm, x_meas], [fm, f_hat], None, age)
+            else:
+                u = self.law.step(self.law_state, [xm, x_meas], [fm, f_hat], None, age, self.v_cap,
+                                  self.ref_step_prev / self.dt, self.v_hat)
             mode = 0
         xw, vw = self.wall_at(t)
         self.u = self.plant.step(self.state, u, 0.0, 0.0, 0.0, xw, vw)

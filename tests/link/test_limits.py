@@ -7,12 +7,12 @@ hostile MasterMsg frames. Stated bounds (measured on this code, 2 s runs, wall o
 * workspace: the RE-40 slave stays within the workspace + 0.01 rad (measured overshoot <= 4 mrad); the PEA
   within + 0.1 um of a 1.3 um workspace (measured <= 0.05 um);
 * velocity: the reference follows a trapezoid (velocity limit, acceleration limit = velocity limit / 0.1 s).
-  The RE-40 slave's own speed (architectures a, b: the SMPC's velocity-capped manifold on the observed
-  velocity, SlaveParams.velocity_limit_device) stays below 1.1x the limit for every master stream, also
-  through the node (measured <= 1.004x; before the cap 1.25x/1.77x for a master running off beyond the
-  workspace / reversing faster than the limit, 0.91x for a hostile stream, 1.14x through the node). The far
-  target's cruise settles at the limit (the closed form of the capped manifold). Architecture c (task law,
-  reference limit only) stays below 2x (measured 1.49x). The PEA (reference limit only: its SMPC's sigma is
+  The RE-40 slave's own speed (architectures a, b: the SMPC's velocity-capped manifold, c: the task law's
+  position task capped the same way, on the observed velocity, SlaveParams.velocity_limit_device) stays below
+  1.1x the limit for every master stream, also through the node (measured <= 1.031x; before the cap
+  1.25x/1.77x (a), 1.49x (c) for a master running off beyond the workspace / reversing faster than the
+  limit, 0.91x for a hostile stream, 1.14x through the node). The far target's cruise settles at the limit
+  (the closed form of the capped manifold). The PEA (reference limit only: its SMPC's sigma is
   no velocity error, see slave/side.py) moves at most 1.1x its limit per tick (measured <= 1.08x).
 * contact: the cap never raises the peak contact force (architecture b's reflex is uncapped in force mode).
 """
@@ -112,15 +112,17 @@ def test_re40_slave_stays_in_its_workspace_and_near_its_velocity_limit(arch, str
     sp = SlaveParams(wall=WallParams(enabled=False), **RE40_LIMITS)
     x, v, s = _run_slave(arch, sp, 1.0, _streams(1.0)[stream])
     assert WS[0] - 0.01 <= x.min() and x.max() <= WS[1] + 0.01, (x.min(), x.max())
-    bound = 2.0 if arch == "c" and stream in ("too_fast", "beyond_workspace") else 1.1
-    assert np.abs(v).max() <= bound * V_LIM, np.abs(v).max()
+    # measured (2 s runs): a 1.000 / 1.004 / 0.876, b 1.000 / 0.971 / 0.740, c 1.000 / 1.031 / 0.703 (before the
+    # device cap, the reference limited alone: a 1.25 / 1.77, b 1.14 / 1.18, c 1.49 / 1.49)
+    assert np.abs(v).max() <= 1.1 * V_LIM, np.abs(v).max()
     assert s.reference_limited_ticks > 0.5 * len(x)
 
 
-def test_re40_far_target_cruise_settles_at_the_velocity_limit():
+@pytest.mark.parametrize("arch", ["a", "c"])
+def test_re40_far_target_cruise_settles_at_the_velocity_limit(arch):
     """Closed form: on the capped manifold a far target is approached at v_lim (encoder quantisation aside)."""
     sp = SlaveParams(wall=WallParams(enabled=False), **RE40_LIMITS)
-    x, v, s = _run_slave("a", sp, 1.0, _streams(1.0)["beyond_workspace"])
+    x, v, s = _run_slave(arch, sp, 1.0, _streams(1.0)["beyond_workspace"])
     cruise = (x > 0.2) & (x < 0.7)
     assert cruise.sum() > 3000
     assert np.median(v[cruise]) == pytest.approx(V_LIM, rel=0.02)
@@ -130,8 +132,9 @@ def test_re40_far_target_cruise_settles_at_the_velocity_limit():
 def test_without_the_device_cap_the_slave_overshoots_its_limit():
     """Negative control: the limited reference alone (velocity_limit_device=False) lets the device run above it."""
     sp = SlaveParams(wall=WallParams(enabled=False), velocity_limit_device=False, **RE40_LIMITS)
-    _, v, _ = _run_slave("a", sp, 1.0, _streams(1.0)["too_fast"])
-    assert np.abs(v).max() > 1.3 * V_LIM
+    for arch in ("a", "c"):
+        _, v, _ = _run_slave(arch, sp, 1.0, _streams(1.0)["too_fast"])
+        assert np.abs(v).max() > 1.3 * V_LIM, arch
 
 
 def test_re40_speed_observer_tracks_the_true_velocity_in_free_motion():
@@ -149,7 +152,7 @@ def test_re40_speed_observer_tracks_the_true_velocity_in_free_motion():
     assert len(errs) > 9000 and np.abs(errs).max() < 0.05
 
 
-@pytest.mark.parametrize("arch", ["a", "b"])
+@pytest.mark.parametrize("arch", ["a", "b", "c"])
 @pytest.mark.parametrize("stream", ["hold", "too_fast"])
 def test_the_device_cap_never_raises_the_contact_force(arch, stream):
     """A wall at 0.1 rad inside the workspace: the device cap does not raise the peak true contact force."""
@@ -157,7 +160,8 @@ def test_the_device_cap_never_raises_the_contact_force(arch, stream):
     peaks = []
     for dev in (False, True):
         sp = SlaveParams(wall=WallParams(position=constant(0.1)), velocity_limit_device=dev, **RE40_LIMITS)
-        s = SlaveSide(sp, arch, DT, 1.0)
+        task = task_law(BilateralScenario(arch=arch, slave=sp), 1) if arch == "c" else None
+        s = SlaveSide(sp, arch, DT, 1.0, task)
         peak = 0.0
         for k in range(15000):
             s.step(k, PeerSample(k, max(0, k - 1), f(k), 0.0, 0.0))
