@@ -49,7 +49,8 @@ must end with ``ticks_run == ticks_logged``. The former criterion (last minute <
 computed and printed, not part of the goal: two single minutes of a series that wanders by 1.5 pp decide it. The
 telemetry children's RSS slope has the same goal (|slope| <= 0.5 MB/min). It used to grow ~1 MB/min with
 ``--rerun save``: rerun's file sink keeps an index entry per chunk written until the file closes; the sink now
-starts a new .rrd segment every ``common.runtime.recorder.SEGMENT_S`` (120 s), which bounds it (see that module).
+starts a new .rrd segment every ``common.runtime.recorder.SEGMENT_S`` (30 s), which bounds it, and sends the
+blueprint once (each ``send_blueprint`` keeps memory inside the rerun SDK; see that module).
 
 Run it alone: ``python -m bench.soak --duration-s 600`` (``--keep`` keeps the run folder, ``--out DIR`` puts it
 there, ``--json FILE`` writes the result with every sample interval's figures); in ``make bench``
@@ -752,7 +753,8 @@ def _summarise(out: Path, duration_s: float, sample_s: float, procs: dict, sampl
         memory[name] = {"first_minute_mb": float(np.mean(first)) if len(first) else None,
                         "last_minute_mb": float(np.mean(last)) if len(last) else None,
                         "max_mb": float(v.max()), "samples": int(len(v)),
-                        "slope_mb_per_min": slope_per_min(t[after], v[after])}
+                        "slope_mb_per_min": slope_per_min(t[after], v[after]),
+                        "series_s_mb": [[round(float(ti), 1), round(float(vi), 2)] for ti, vi in zip(t, v)]}
     load_min = [load_rates(b, loop_cpu) for b in bin_intervals(intervals, 60.0, full)]
     n_fine = int(duration_s // sample_s)
     load_fine = [load_rates(b, loop_cpu) for b in bin_intervals(intervals, sample_s, n_fine)]

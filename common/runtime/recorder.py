@@ -14,17 +14,19 @@ Master and slave are separate processes with separate ``RerunSink``s created wit
 ``app_id``: a viewer they both connect to shows them as one recording; saved to two .rrd files, opening both
 files in one viewer (``rerun a.rrd b.rrd``) merges them the same way.
 
-Saved recordings are split into segments of ``segment_s`` (default ``SEGMENT_S`` = 120 s): ``master.rrd`` holds
+Saved recordings are split into segments of ``segment_s`` (default ``SEGMENT_S`` = 30 s): ``master.rrd`` holds
 the first, ``master-001.rrd``, ``master-002.rrd`` ... the next ones (the sink's recording stream is saved to the
 next file at the first send after ``segment_s``; rerun closes the previous file with its footer). Every segment is
-a complete .rrd of the same recording (same ``recording_id``; its own store info, the entities' static series
-styles and, if one was sent, the blueprint) that ``rerun rrd verify`` accepts; open all of a run's files together
+a complete .rrd of the same recording (same ``recording_id``; its own store info and the entities' static series
+styles; the blueprint, if one was sent, is in the first only: each ``send_blueprint`` keeps memory inside the
+rerun SDK for good) that ``rerun rrd verify`` accepts; open all of a run's files together
 (``rerun runs/demo-…/*/*.rrd``) to see the whole recording; ``rrd_segments(path)`` lists one side's files.
 Why: rerun's file sink keeps an index entry (the footer's manifest) in memory for every chunk it has written
 until the file is closed, ~360 bytes per chunk (measured): 12 chunks per send, 4 sends a second, ~1 MB/min for as
 long as the file is open. Without the footer (``save(write_footer=False)``) memory stays flat, but rerun 0.41's
 ``rrd verify`` rejects such a file and readers that need the manifest lose random access. Closing the file every
-``segment_s`` bounds that index to one segment's chunks (~2 MB at 120 s).
+``segment_s`` bounds that index to one segment's chunks (~0.5 MB at 30 s; 30 rather than 120 s keeps the
+sawtooth small: in 10-minute soaks the slave's child measured -0.06 MB/min at 30 s, -0.10 to +0.81 at 120 s).
 
 Where to send from: a ``send`` of 0.25 s (2500 rows x 12 channels) costs milliseconds of Python and Rust time
 (measured 2-13 ms on a loaded 2-vCPU machine, 30 ms for the first), tens of 100 us periods. Inline in the loop
@@ -60,7 +62,7 @@ import numpy as np
 __all__ = ["Recorder", "RerunSink", "TelemetryProcess", "rrd_segments", "SEGMENT_S"]
 
 #: Saved recordings start a new .rrd file (segment) every this many seconds (see the module docstring).
-SEGMENT_S = 120.0
+SEGMENT_S = 30.0
 
 _log = logging.getLogger(__name__)
 
@@ -225,7 +227,6 @@ class RerunSink:
         self._seg_index = 0
         self._seg_t0 = 0.0
         self._seg_warned = False
-        self._blueprint_sides: tuple[str, ...] | None = None
         self._entities: dict[str, str] = {}
         self._rr = None
         self._rec = None
@@ -310,11 +311,13 @@ class RerunSink:
             return
         self._seg_index += 1
         self.paths.append(nxt)
-        try:  # each segment is self-contained: the series styles (and the blueprint) again
+        # each segment carries the series styles again; the blueprint stays in the first segment only: every
+        # send_blueprint keeps ~0.4-0.8 MB inside the rerun SDK for good (measured: 100 sends +38 MB; 250
+        # rotations re-sending it +198 MB, without it +0.5 MB), and a viewer opening the run's files together
+        # takes it from the first
+        try:
             for k, (channel, ent) in enumerate(self._entities.items()):
                 self._log_static(rec, channel, ent, k)
-            if self._blueprint_sides is not None:
-                rec.send_blueprint(self._blueprint(self._blueprint_sides))
         except Exception as exc:  # noqa: BLE001
             self._failed("segment set-up", exc)
 
@@ -376,6 +379,11 @@ class RerunSink:
                     columns=rr.Scalars.columns(scalars=np.asarray(values, dtype=np.float64)),
                     strict=True,
                 )
+            if self.mode == "save":
+                # wait until rerun has written this batch: a writer that falls behind (a starved, nice-10 child)
+                # then holds the rows in our bounded shared-memory ring, where an overflow is counted, instead
+                # of queueing them inside rerun, where they would show only as memory growth
+                self._rec.flush(timeout_sec=self._flush_timeout_s)
             self.batches_sent += 1
             self.rows_sent += int(ticks.size)
             return True
@@ -390,7 +398,6 @@ class RerunSink:
         try:
             sides = tuple(sides)
             self._rec.send_blueprint(self._blueprint(sides))
-            self._blueprint_sides = sides  # every later segment gets it too
             return True
         except Exception as exc:  # noqa: BLE001
             self._failed("send_blueprint", exc)

@@ -414,8 +414,8 @@ def _scalar_rows(printed: str) -> dict[str, int]:
 
 def test_rerun_sink_splits_a_saved_recording_into_verified_segments_with_every_row(rerun_env):
     """rerun's file sink keeps a footer entry per chunk in memory until the file closes: the sink closes its file
-    every segment_s and goes on in <stem>-001.rrd ...; every segment verifies, holds the recording id, the
-    entities' styles and the blueprint, and together they hold every row once."""
+    every segment_s and goes on in <stem>-001.rrd ...; every segment verifies, holds the recording id and the
+    entities' styles, the first the blueprint, and together they hold every row once."""
     from common.runtime.recorder import rrd_segments
 
     tmp_path, env = rerun_env
@@ -437,7 +437,9 @@ def test_rerun_sink_splits_a_saved_recording_into_verified_segments_with_every_r
         printed = _rerun(env, "rrd", "print", "-v", f)
         assert printed.returncode == 0, printed.stderr
         out = printed.stdout
-        assert "rec-seg-1" in out and "Blueprint" in out
+        assert "rec-seg-1" in out
+        # the blueprint in the first segment only (each send_blueprint keeps memory inside rerun for good)
+        assert ("Blueprint" in out) == (f == sink.paths[0]), f
         for name in CHANNELS:
             assert f"/master/{name}@SeriesLines:names" in out, (f, name)
         for ent, n in _scalar_rows(out).items():
