@@ -115,7 +115,7 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
-def rss_mb(pid: int) -> float | None:
+def rss_mb(pid: int | str = "self") -> float | None:
     """VmRSS of ``pid`` in MB (1e6 bytes), None once it is gone."""
     try:
         for line in Path(f"/proc/{pid}/status").read_text().splitlines():
@@ -142,6 +142,7 @@ def telemetry_child(pid: int) -> int | None:
 
 def slope_per_min(t_s: np.ndarray, y: np.ndarray) -> float | None:
     """Least-squares slope of ``y`` against time, per minute."""
+    t_s, y = np.asarray(t_s, dtype=float), np.asarray(y, dtype=float)
     if len(t_s) < 3 or np.ptp(t_s) <= 0:
         return None
     return float(np.polyfit(t_s / 60.0, y, 1)[0])

@@ -29,6 +29,8 @@ from pathlib import Path
 
 import numpy as np
 
+from bench.soak import rss_mb, slope_per_min  # the soak's own readings: VmRSS in MB, slope per minute
+
 ROOT = Path(__file__).resolve().parents[1]
 _MARK = "TELEMETRY_MEM_VARIANT"
 
@@ -64,24 +66,6 @@ VARIANTS: dict[str, tuple[dict[str, str], dict, str]] = {
                       "write_footer=False and malloc_trim(0) after each send"),
     "child": ({}, {"child": True}, "the real TelemetryProcess child (recorder.py as it is), its RSS sampled"),
 }
-
-
-def rss_mb(pid: int | str = "self") -> float | None:
-    """VmRSS in MB (1e6 bytes), None if the process is gone."""
-    try:
-        for line in Path(f"/proc/{pid}/status").read_text().splitlines():
-            if line.startswith("VmRSS:"):
-                return int(line.split()[1]) * 1024 / 1e6
-    except (OSError, ValueError, IndexError):
-        return None
-    return None
-
-
-def slope_per_min(t_s, y) -> float | None:
-    t_s, y = np.asarray(t_s, float), np.asarray(y, float)
-    if len(t_s) < 3 or np.ptp(t_s) <= 0:
-        return None
-    return float(np.polyfit(t_s / 60.0, y, 1)[0])
 
 
 def _values(ticks: np.ndarray, n_channels: int) -> np.ndarray:
