@@ -130,6 +130,30 @@ def kill_hard(p: subprocess.Popen) -> float:
     return t
 
 
+def listening_tcp_ports(pid: int | str = "self") -> set[int]:
+    """Ports of the TCP sockets in LISTEN state that process ``pid`` holds (from /proc; no ss or psutil)."""
+    inodes = set()
+    for fd in os.listdir(f"/proc/{pid}/fd"):
+        try:
+            target = os.readlink(f"/proc/{pid}/fd/{fd}")
+        except OSError:
+            continue
+        if target.startswith("socket:["):
+            inodes.add(target[8:-1])
+    ports = set()
+    for table in ("tcp", "tcp6"):
+        try:
+            with open(f"/proc/{pid}/net/{table}") as f:
+                rows = f.read().splitlines()[1:]
+        except OSError:
+            continue
+        for row in rows:
+            cols = row.split()
+            if cols[3] == "0A" and cols[9] in inodes:        # 0A = TCP_LISTEN
+                ports.add(int(cols[1].rsplit(":", 1)[1], 16))
+    return ports
+
+
 def read_summary(out: Path) -> dict:
     return json.loads((Path(out) / "summary.json").read_text())
 

@@ -282,14 +282,12 @@ def test_loop_delay_fault_in_scenario_time():
     (["--period-ms", "0"], "--period-ms: must be a positive number"),
 ])
 def test_bad_values_give_one_clear_error(args, words, capsys):
-    pytest.importorskip("zenoh")
     assert main(args + ["--listen", f"tcp/127.0.0.1:{ph.free_port()}"]) == 2
     err = capsys.readouterr().err
     assert err.startswith("teleop-link: error: ") and words in err and err.count("\n") == 1, err
 
 
 def test_a_bad_scenario_fault_gives_one_clear_error(tmp_path, capsys):
-    pytest.importorskip("zenoh")
     bad = tmp_path / "bad.toml"
     bad.write_text('[[faults]]\nkind = "outage"\nat_s = 1.0\nduration_s = 0.5\ndelay_ms = 5.0\n')
     assert main(["--scenario", str(bad), "--listen", f"tcp/127.0.0.1:{ph.free_port()}"]) == 2
@@ -315,7 +313,6 @@ def test_real_relay_applies_a_scripted_outage_on_the_sides_timeline(tmp_path):
     """slave <- relay <- master on loopback, placement relay, a to_slave outage [2.5, 3.5) s: the slave's link
     age grows past its watchdog and it holds in its safe state during the window, then recovers; the master
     (to_master untouched) never goes safe; the relay's config is read and changed while it runs."""
-    pytest.importorskip("zenoh")
     from link.relay import query_config
 
     at_s, dur_s, run_s, wd_ms = 3.0, 1.0, 6.5, 50.0

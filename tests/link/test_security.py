@@ -102,26 +102,6 @@ def _result(p: subprocess.Popen, timeout_s: float) -> dict:
     return json.loads(lines[-1])
 
 
-def listening_tcp_ports(pid: int) -> list[int]:
-    """Ports of the TCP sockets in LISTEN state that process ``pid`` holds (from /proc, no ss needed)."""
-    inodes = set()
-    for fd in os.listdir(f"/proc/{pid}/fd"):
-        try:
-            target = os.readlink(f"/proc/{pid}/fd/{fd}")
-        except OSError:
-            continue
-        if target.startswith("socket:["):
-            inodes.add(target[8:-1])
-    ports = []
-    for table in ("tcp", "tcp6"):
-        with open(f"/proc/{pid}/net/{table}") as f:
-            for line in list(f)[1:]:
-                cols = line.split()
-                if cols[3] == "0A" and cols[9] in inodes:        # 0A = TCP_LISTEN
-                    ports.append(int(cols[1].rsplit(":", 1)[1], 16))
-    return ports
-
-
 def _tls_client(d: Path, who: str) -> dict:
     """Zenoh settings of a TLS client presenting ``who``'s certificate (a role of ``d`` or a rogue's)."""
     base = d / "rogue" / who if who in ("intruder", "otherca") else d / who
@@ -159,8 +139,8 @@ def test_secure_slave_accepts_only_the_master(procs, secure_dir, tmp_path, recor
     rogues = {k: _start(procs, _rogue_args(k, port, session, secure_dir))
               for k in ("plain", "nocert", "otherca", "intruder", "forger")}
     time.sleep(1.0)
-    master_listens = listening_tcp_ports(m.pid)
-    slave_listens = listening_tcp_ports(s.pid)
+    master_listens = ph.listening_tcp_ports(m.pid)
+    slave_listens = ph.listening_tcp_ports(s.pid)
     # the emergency stop: the intruder (holding the stolen message key) cannot stop the slave, the operator can
     hkey = (secure_dir / "hmac.key").read_bytes()
     stops = {who: _estop(secure_dir, who, ep, session, hkey, wait_s) for who, wait_s in (("intruder", 0.8),
@@ -179,7 +159,7 @@ def test_secure_slave_accepts_only_the_master(procs, secure_dir, tmp_path, recor
           "master sent:", ms["messages_sent"])
     assert ss["secure"] and ms["secure"]
     # the master has no listening socket; the check itself sees the slave's listener
-    assert master_listens == []
+    assert master_listens == set()
     assert port in slave_listens
     # the rogues really tried
     assert all(r["sent"] > 0.5 * RATE_HZ * ATTACK_S for r in reports.values()), reports

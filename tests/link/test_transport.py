@@ -13,6 +13,7 @@ import threading
 import time
 
 import pytest
+import zenoh
 
 from common.messages import MasterMsg, SlaveMsg, encode, try_decode
 from common.params import ConfigError
@@ -26,9 +27,9 @@ from link.transport import (
     validate_endpoint,
 )
 
-zenoh = pytest.importorskip("zenoh")
-
 ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from proc_helpers import listening_tcp_ports  # noqa: E402
 
 
 def free_port() -> int:
@@ -444,42 +445,18 @@ def test_process_exits_promptly_after_zenoh_use(how):
 
 
 # --------------------------------------------------------------------------- listening sockets of this process
-def _listening_tcp_ports() -> set[int]:
-    """Ports of TCP sockets in LISTEN state owned by this process (from /proc, no psutil)."""
-    inodes = set()
-    for fd in os.listdir("/proc/self/fd"):
-        try:
-            link = os.readlink(f"/proc/self/fd/{fd}")
-        except OSError:
-            continue
-        if link.startswith("socket:["):
-            inodes.add(link[8:-1])
-    ports = set()
-    for table in ("/proc/net/tcp", "/proc/net/tcp6"):
-        try:
-            with open(table) as f:
-                rows = f.read().splitlines()[1:]
-        except OSError:
-            continue
-        for row in rows:
-            cols = row.split()
-            if cols[3] == "0A" and cols[9] in inodes:   # 0A = TCP_LISTEN
-                ports.add(int(cols[1].rsplit(":", 1)[1], 16))
-    return ports
-
-
 @pytest.mark.skipif(not os.path.exists("/proc/self/fd"), reason="needs Linux /proc")
 def test_empty_listen_opens_no_listening_socket():
     ep_port = free_port()
-    base = _listening_tcp_ports()
+    base = listening_tcp_ports()
     k = keys("listen")
     a = ZenohTransport(ZenohEndpointConfig(listen=(f"tcp/127.0.0.1:{ep_port}",)), k.master, k.slave)
     try:
-        assert _listening_tcp_ports() - base == {ep_port}          # exactly the requested listener
+        assert listening_tcp_ports() - base == {ep_port}          # exactly the requested listener
         b = ZenohTransport(ZenohEndpointConfig(connect=(f"tcp/127.0.0.1:{ep_port}",)), k.slave, k.master)
         try:
             assert b.wait_matched(5.0)
-            assert _listening_tcp_ports() - base == {ep_port}      # b added no listener
+            assert listening_tcp_ports() - base == {ep_port}      # b added no listener
         finally:
             b.close()
         # The check can fail: a zenoh peer left to its defaults does open a listener (tcp/[::]:0).
@@ -487,7 +464,7 @@ def test_empty_listen_opens_no_listening_socket():
         zc.insert_json5("scouting/multicast/enabled", "false")
         raw = zenoh.open(zc)
         try:
-            assert len(_listening_tcp_ports() - base - {ep_port}) >= 1
+            assert len(listening_tcp_ports() - base - {ep_port}) >= 1
         finally:
             raw.close()
     finally:
