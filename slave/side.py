@@ -208,27 +208,19 @@ class SlaveSide:
         if self.speed_obs is not None:
             self.v_hat = self.speed_obs.step(self.speed_state, x_meas, self.u, f_hat)
         xm = self._limited_peer_position(peer.position if peer is not None else 0.0, x_meas)
+        # the reference's rate and the observed speed feed the velocity cap; with no limit (v_cap infinite) the
+        # laws ignore them and are the thesis laws bit for bit
+        r_dot = self.ref_step_prev / self.dt
         if self.arch == "a":
-            if self.v_cap == math.inf:
-                u = self.law.step(self.law_state, x_meas, xm)
-            else:
-                u = self.law.step(self.law_state, x_meas, xm, None, self.ref_step_prev / self.dt, self.v_hat)
+            u = self.law.step(self.law_state, x_meas, xm, None, r_dot, self.v_hat)
             mode = 0
         elif self.arch == "b":
-            if self.v_cap == math.inf:
-                u = self.law.step(self.law_state, x_meas, f_hat, xm)
-            else:
-                u = self.law.step(self.law_state, x_meas, f_hat, xm, None, self.ref_step_prev / self.dt,
-                                  self.v_hat)
+            u = self.law.step(self.law_state, x_meas, f_hat, xm, None, r_dot, self.v_hat)
             mode = self.law_state.mode
         else:
             fm = peer.force if peer is not None else 0.0
             age = tick - peer.sent_tick if peer is not None else 0
-            if self.v_cap == math.inf:
-                u = self.law.step(self.law_state, [xm, x_meas], [fm, f_hat], None, age)
-            else:
-                u = self.law.step(self.law_state, [xm, x_meas], [fm, f_hat], None, age, self.v_cap,
-                                  self.ref_step_prev / self.dt, self.v_hat)
+            u = self.law.step(self.law_state, [xm, x_meas], [fm, f_hat], None, age, self.v_cap, r_dot, self.v_hat)
             mode = 0
         xw, vw = self.wall_at(t)
         self.u = self.plant.step(self.state, u, 0.0, 0.0, 0.0, xw, vw)
