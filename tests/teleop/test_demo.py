@@ -73,7 +73,7 @@ def test_no_process_left_behind(demo):
 # ------------------------------------------------------------------------------ emergency-stop keys
 def test_estop_keys_are_off_when_stdin_is_not_a_terminal():
     """A pipe (CI, a script) as stdin: no key reading, so the demo cannot block on it."""
-    from teleop.demo import KeyControl
+    from teleop.keys import KeyControl
     r, w = os.pipe()
     try:
         with os.fdopen(r, "r") as stdin:
@@ -87,7 +87,7 @@ def test_estop_keys_on_a_terminal_send_stop_and_clear():
     import pty
     import time as _time
 
-    from teleop.demo import KeyControl
+    from teleop.keys import KeyControl
     master_fd, slave_fd = pty.openpty()
     sent = []
     try:
