@@ -8,7 +8,8 @@ automatically. A module provides::
     run(selected, steps, batch, do_profile) -> list[dict]   # one row per case (JSON-serialisable)
     format_table(rows) -> str
 
-``--only NAME`` (repeatable) selects a module (all its cases) or a single case by name.
+``--only NAME`` (repeatable) selects a module (all its cases) or a single case by name. ``--load FACTOR`` runs them
+beside the load harness (teleop/load.py: FACTOR busy workers per CPU) and records the load it measured.
 """
 
 from __future__ import annotations
@@ -75,9 +76,22 @@ def main(argv: list[str] | None = None) -> int:
                     help="also print a cProfile of every case (always done when a floor is missed)")
     ap.add_argument("--out", default="runs/bench/latest.json", help="JSON output path")
     ap.add_argument("--list", action="store_true", help="list modules and cases, then exit")
+    ap.add_argument("--load", type=float, default=None, metavar="FACTOR",
+                    help="run the benchmarks beside the load harness (teleop/load.py): FACTOR busy workers per CPU "
+                         "(3: a run queue of about 3x the CPU count) from before the first benchmark to after the "
+                         "last (at most an hour); the load it measured goes into the JSON as 'load_harness'. "
+                         "Default: off")
     args = ap.parse_args(argv)
     if args.steps < 1 or args.batch < 1:
         ap.error("--steps and --batch must be >= 1")
+    harness = None
+    if args.load is not None:
+        from teleop.load import MAX_DURATION_S, LoadError, LoadHarness
+
+        try:
+            harness = LoadHarness(args.load, duration_s=MAX_DURATION_S)
+        except LoadError as e:
+            ap.error(f"--load: {str(e).partition(': ')[2] or e}")
 
     mods = discover()
     if args.list:
@@ -92,20 +106,36 @@ def main(argv: list[str] | None = None) -> int:
           f"BLAS threads {threads['OPENBLAS_NUM_THREADS']}")
     results = {}
     missed = []
-    for m, cases in plan.items():
-        mod = mods[m]
-        print(f"\n== {m}: {getattr(mod, 'METHOD', '')}")
-        rows = mod.run(cases, steps=args.steps, batch=args.batch, do_profile=args.profile)
-        print(mod.format_table(rows))
-        results[m] = {"method": getattr(mod, "METHOD", ""), "rows": rows}
-        missed += [f"{m}.{r['name']}" for r in rows if r.get("meets_floor") is False]
+    load_report = None
+    if harness is not None:
+        harness.start()
+        print(f"beside the load harness: {harness.procs} busy workers ({harness.factor:g} per CPU), "
+              f"ended after the last benchmark")
+    try:
+        for m, cases in plan.items():
+            mod = mods[m]
+            print(f"\n== {m}: {getattr(mod, 'METHOD', '')}")
+            rows = mod.run(cases, steps=args.steps, batch=args.batch, do_profile=args.profile)
+            print(mod.format_table(rows))
+            results[m] = {"method": getattr(mod, "METHOD", ""), "rows": rows}
+            missed += [f"{m}.{r['name']}" for r in rows if r.get("meets_floor") is False]
+    finally:
+        if harness is not None:
+            from teleop.load import summary_lines
+
+            still_loaded = harness.running
+            load_report = harness.stop()
+            print("\n" + "\n".join(summary_lines(load_report)))
+            if not still_loaded:
+                print("warning: the harness's workers reached their bound before the benchmarks ended; the last "
+                      "benchmarks ran unloaded")
     doc = {
         "created": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
         "python": sys.version.split()[0], "implementation": platform.python_implementation(),
         "machine": platform.machine(), "platform": platform.platform(),
         "argv": sys.argv[1:] if argv is None else argv, "steps": args.steps, "batch": args.batch,
         "cpu_count": os.cpu_count(), "loadavg_start": list(load), "loadavg_end": list(os.getloadavg()),
-        "blas_threads_env": threads,
+        "blas_threads_env": threads, "load_harness": load_report,
         "results": results, "floors_missed": missed,
     }
     out = Path(args.out)

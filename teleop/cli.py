@@ -6,6 +6,7 @@
     teleop scenario show NAME [--scenario FILE.toml] [--set KEY=VALUE ...]
     teleop demo [--out DIR]
     teleop sweep [--arch a,b,c] [--delay-ms 0,1,...] [--loss 0,0.1,0.3] [--workers N] [--out DIR] ...
+    teleop load [--factor 3 | --procs N] [--seconds 60] [--duty D] [--mem-mb MB] [--viewer] [--json FILE]
     teleop --version
 
 Exit codes: 0 success (for runs: every claim passed), 1 a claim failed, 2 a usage or configuration
@@ -450,6 +451,7 @@ COMMAND_MODULES: list[str] = [
     "teleop.linkctl",
     "teleop.pki",
     "experiments.faults",
+    "teleop.load",
 ]
 
 
