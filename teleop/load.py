@@ -782,6 +782,12 @@ def _cmd_load(args) -> int:
         raise ConfigError("--factor and --procs: give one of them (workers per CPU, or workers)")
     if not (math.isfinite(args.every_s) and args.every_s > 0):
         raise ConfigError(f"--every-s: must be > 0, got {args.every_s:g}")
+    if args.json:
+        try:  # before the load starts: a bad path fails now, not after the run
+            os.makedirs(os.path.dirname(os.path.abspath(args.json)), exist_ok=True)
+            open(args.json, "a").close()
+        except OSError as e:
+            raise ConfigError(f"--json: cannot write {args.json}: {e.strerror}") from None
     try:
         h = LoadHarness(args.factor, procs=args.procs, duration_s=args.seconds, duty=args.duty,
                         period_ms=args.period_ms, mem_mb=args.mem_mb, viewer=args.viewer)
