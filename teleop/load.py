@@ -167,7 +167,10 @@ def _worker(spec: dict) -> int:
     signal.signal(signal.SIGTERM, signal.SIG_IGN)
     st.update(pid=os.getpid(), reason="stopped" if stop[0] else "deadline", wall_s=time.monotonic() - t_start,
               bytes_copied=st["chunks_copied"] * _CHUNK, mem_bytes=2 * half)
-    os.write(fd, ("done " + json.dumps(st) + "\n").encode())
+    try:
+        os.write(fd, ("done " + json.dumps(st) + "\n").encode())
+    except OSError:  # the harness is gone (no parent-death signal off Linux): nobody to tell
+        pass
     return 0
 
 
