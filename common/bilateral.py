@@ -51,8 +51,8 @@ class SlavePositionLaw:
         return SMPCState()
 
     def step(self, st: SMPCState, x_s: float, x_m_peer: float, u_applied_prev: float | None = None,
-             r_dot: float = 0.0, v: float | None = None) -> float:
-        return self.pc.step(st, self.alpha * x_m_peer - x_s, u_applied_prev, r_dot, v)
+             r_dot: float = 0.0, v: float | None = None, n: int = 1) -> float:
+        return self.pc.step(st, self.alpha * x_m_peer - x_s, u_applied_prev, r_dot, v, True, n)
 
 
 class MasterForceLaw:
@@ -66,8 +66,9 @@ class MasterForceLaw:
     def new_state(self) -> SMFCState:
         return SMFCState()
 
-    def step(self, st: SMFCState, f_m: float, f_s_peer: float, u_applied_prev: float | None = None) -> float:
-        return self.fc.step(st, -self.beta * f_s_peer, f_m, u_applied_prev)
+    def step(self, st: SMFCState, f_m: float, f_s_peer: float, u_applied_prev: float | None = None,
+             n: int = 1) -> float:
+        return self.fc.step(st, -self.beta * f_s_peer, f_m, u_applied_prev, n)
 
 
 class SlaveHybridLaw:
@@ -88,9 +89,9 @@ class SlaveHybridLaw:
         return self.hc.new_state()
 
     def step(self, st, x_s: float, f_s: float, x_m_peer: float, u_applied_prev: float | None = None,
-             r_dot: float = 0.0, v: float | None = None) -> float:
+             r_dot: float = 0.0, v: float | None = None, n: int = 1) -> float:
         return self.hc.step(st, self.alpha * x_m_peer - x_s, f_s, self.f_lim, -self.f_lim, u_applied_prev,
-                            r_dot, v)
+                            r_dot, v, n)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -177,7 +178,7 @@ class TaskLaw:
         return TaskState(self.n)
 
     def step(self, st: TaskState, x, f, u_applied_prev: float | None = None, age_ticks: float = 0.0,
-             v_limit: float = math.inf, r_dot: float = 0.0, v: float | None = None) -> float:
+             v_limit: float = math.inf, r_dot: float = 0.0, v: float | None = None, n: int = 1) -> float:
         """``x[i]``, ``f[i]``: positions and forces of every peer (own fresh, others as last received);
         ``age_ticks``: how old the oldest peer data is (ticks since it was sent).
 
@@ -188,8 +189,13 @@ class TaskLaw:
         v + v_limit]`` (``v`` the slave's velocity; None: ``e_dot + r_dot``, ``r_dot`` the rate of
         ``alpha x_0``) caps that at ``v_limit``. The clip is continuous and acts in this peer's own update only
         (the limit is the slave's, whatever its peers compute); with ``v_limit`` infinite the law is unchanged
-        bit for bit."""
+        bit for bit. ``n``: ticks since this peer's last step (1 normally, more after missed ticks): the task
+        errors' derivatives and the reaching terms use the real elapsed time (as :meth:`common.smc.SMPC.step`);
+        1 is (5.43) bit for bit."""
+        elapsed = n
         n, a, dt = self.n, self.a, self.dt
+        if elapsed != 1:
+            a, dt = a ** elapsed, dt * elapsed
         c, dx = self.c, self.d_x
         if self.age_scale_ticks > 0.0:
             st.age = self.age_a * st.age + (1.0 - self.age_a) * max(age_ticks - 1.0, 0.0)
@@ -223,7 +229,7 @@ class TaskLaw:
             ds = a * st.dsig[k] + (1.0 - a) * (sig[k] - st.sig[k]) / dt if k == n - 1 else \
                 (sig[k] - st.sig[k]) / dt
             st.dsig[k] = ds
-            incr += self.row[k] * (ds + (dx if k < n - 1 else self.d_f) * sig[k])
+            incr += self.row[k] * (elapsed * ds + elapsed * (dx if k < n - 1 else self.d_f) * sig[k])
         st.sig = sig
         me = self.me
         u_prev = st.u[me] if u_applied_prev is None else u_applied_prev

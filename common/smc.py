@@ -150,12 +150,16 @@ class SMPC:
         state.started = True
 
     def step(self, state: SMPCState, e: float, u_applied_prev: float | None = None, r_dot: float = 0.0,
-             v: float | None = None, cap: bool = True) -> float:
+             v: float | None = None, cap: bool = True, n: int = 1) -> float:
+        """``n``: ticks since this law's last step (1 normally; more after the loop missed ticks): the error's
+        derivative is taken over the real time elapsed and its low-pass advances by ``n`` ticks, and the
+        reaching term ``D sigma`` integrates over that time, so a late step sees no derivative spike.
+        ``n = 1`` is the thesis law bit for bit."""
         first = not state.started
         if first:
             self.reset(state, e, state.u if u_applied_prev is None else u_applied_prev)
-        raw = (e - state.e) / self.dt
-        a = self.a
+        raw = (e - state.e) / (self.dt * n)
+        a = self.a if n == 1 else self.a ** n
         de = a * state.de + (1.0 - a) * raw
         sigma = self.c * e + de
         vl = self.v_limit
@@ -173,7 +177,7 @@ class SMPC:
             state.capped = 0
         d = self.const_d if self.const_d is not None else slope(self.slope_p, abs(e))
         u_prev = state.u if u_applied_prev is None else u_applied_prev
-        u = u_prev + self.gain * ((sigma - state.sigma) / self.dt + d * sigma)
+        u = u_prev + self.gain * ((sigma - state.sigma) / self.dt + n * d * sigma)
         if u > self.u_max:
             u = self.u_max
         elif u < self.u_min:
@@ -224,15 +228,17 @@ class SMFC:
         self.dt = dt_s
         self.u_min, self.u_max = u_min, u_max
 
-    def step(self, state: SMFCState, f_ref: float, f: float, u_applied_prev: float | None = None) -> float:
+    def step(self, state: SMFCState, f_ref: float, f: float, u_applied_prev: float | None = None,
+             n: int = 1) -> float:
+        """``n``: ticks since the last step (see :meth:`SMPC.step`); 1 is (3.32) bit for bit."""
         sigma = f_ref - f
         if not state.started:
             state.sigma = sigma
             state.started = True
-        a = self.a
-        dsig = a * state.dsig + (1.0 - a) * (sigma - state.sigma) / self.dt
+        a = self.a if n == 1 else self.a ** n
+        dsig = a * state.dsig + (1.0 - a) * (sigma - state.sigma) / (self.dt * n)
         u_prev = state.u if u_applied_prev is None else u_applied_prev
-        u = u_prev + self.gain * (dsig + self.d * sigma)
+        u = u_prev + self.gain * (n * dsig + n * self.d * sigma)
         if u > self.u_max:
             u = self.u_max
         elif u < self.u_min:
@@ -474,7 +480,10 @@ class SMHC:
         return SMHCState(u0)
 
     def step(self, st: SMHCState, e_p: float, f_hat: float, f_lim_pos: float, f_lim_neg: float,
-             u_applied_prev: float | None = None, r_dot: float = 0.0, v: float | None = None) -> float:
+             u_applied_prev: float | None = None, r_dot: float = 0.0, v: float | None = None,
+             n: int = 1) -> float:
+        """``n``: ticks since the last step (see :meth:`SMPC.step`): the force errors' derivatives and the
+        estimators' integration (4.12) use the real elapsed time; 1 is the cascade bit for bit."""
         sp = f_lim_pos - f_hat
         sn = f_lim_neg - f_hat
         if not st.started:
@@ -482,6 +491,8 @@ class SMHC:
             st.sig_pos, st.sig_neg = sp, sn
             st.started = True
         a, dt, d, inv = self.a, self.dt, self.d, self.inv
+        if n != 1:
+            a, dt, inv = a ** n, dt * n, inv * n
         dsp = a * st.dsig_pos + (1.0 - a) * (sp - st.sig_pos) / dt
         dsn = a * st.dsig_neg + (1.0 - a) * (sn - st.sig_neg) / dt
         # (4.12) with '+': force on the environment grows with the position error. An estimator that was not in
@@ -520,4 +531,4 @@ class SMHC:
         # the velocity cap (if any) acts in position mode only: in a force mode the SMPC tracks an estimated
         # error whose rate is not the reference's, and the reflex must be free to retreat as fast as the
         # environment pushes (a capped retreat lets the contact force rise)
-        return self.pc.step(st.pc, e, u_applied_prev, r_dot, v, mode == MODE_POSITION)
+        return self.pc.step(st.pc, e, u_applied_prev, r_dot, v, mode == MODE_POSITION, n)

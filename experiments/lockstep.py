@@ -103,7 +103,31 @@ class _Loopback:
         return frames
 
 
-def run_nodes(sc: BilateralScenario) -> dict[str, np.ndarray]:
+def miss_pattern(n_ticks: int, fraction: float, run_ticks: tuple[int, int] = (1, 1), seed: int = 0) -> np.ndarray:
+    """Ticks a loop misses (True), as overruns come on a busy host: runs of ``run_ticks[0]..run_ticks[1]``
+    consecutive ticks (uniform), started at random so that about ``fraction`` of all ticks are missed.
+    Deterministic for a seed; for :func:`run_nodes`'s ``miss_master`` / ``miss_slave``."""
+    if not 0.0 <= fraction < 1.0:
+        raise ValueError(f"fraction must be in [0, 1), got {fraction!r}")
+    lo, hi = run_ticks
+    if not 1 <= lo <= hi:
+        raise ValueError(f"run_ticks must be (lo, hi) with 1 <= lo <= hi, got {run_ticks!r}")
+    rng = np.random.default_rng(seed)
+    miss = np.zeros(n_ticks, bool)
+    mean_run = 0.5 * (lo + hi)
+    p = fraction / (mean_run * (1.0 - fraction) + fraction)    # a run starts on a kept tick with probability p
+    k = 0
+    while k < n_ticks:
+        if rng.random() < p:
+            r = int(rng.integers(lo, hi + 1))
+            miss[k:k + r] = True
+            k += r
+        k += 1
+    return miss
+
+
+def run_nodes(sc: BilateralScenario, miss_master: np.ndarray | None = None,
+              miss_slave: np.ndarray | None = None) -> dict[str, np.ndarray]:
     """Run the scenario through two :class:`link.node.Node` loops (the processes' runtime) in lockstep.
 
     Each tick both nodes step (read through their inline link, watchdog, law, write); the frames each one
@@ -120,6 +144,11 @@ def run_nodes(sc: BilateralScenario) -> dict[str, np.ndarray]:
     at ``at_s + duration_s`` a new side and node start afresh (new epoch, fresh link state; the slave's plant at
     rest at the origin, the master's device where the operator's hand holds it), as a restarted process does, but without the process's start-up time. Other process kinds
     (relay, network namespaces) need real processes and are ignored.
+
+    ``miss_master`` / ``miss_slave`` (boolean per tick, e.g. :func:`miss_pattern`): ticks that side's loop
+    misses, handled as the real-time process handles an overrun (``Node.hold_step``: the plant moves on with
+    the held command, the drive's watchdog and the node's overload supervisor act; nothing read or sent).
+    ``overload_m`` / ``overload_s`` record 1 while that node is in its overload safe state.
     """
     import dataclasses
 
@@ -145,10 +174,16 @@ def run_nodes(sc: BilateralScenario) -> dict[str, np.ndarray]:
     m, nm = new_master(tm)
     s, ns = new_slave(ts)
     keys = ("t", "x_m", "x_s", "f_m", "f_s", "u_m", "u_s", "mode", "safe_m", "safe_s", "age_m", "age_s",
-            "peer_x_m", "peer_f_m", "peer_x_s", "peer_f_s")
+            "peer_x_m", "peer_f_m", "peer_x_s", "peer_f_s", "overload_m", "overload_s")
     rec = {k: np.full(n, np.nan) for k in keys}
     (t_a, xm_a, xs_a, fm_a, fs_a, um_a, us_a, mode_a, sm_a, ss_a, am_a, as_a, pxm_a, pfm_a, pxs_a,
-     pfs_a) = (rec[k] for k in keys)
+     pfs_a, om_a, os_a) = (rec[k] for k in keys)
+    for name, miss in (("miss_master", miss_master), ("miss_slave", miss_slave)):
+        if miss is not None and len(miss) < n:
+            raise ValueError(f"{name}: {len(miss)} ticks for a run of {n}")
+    no_miss = np.zeros(n, bool)
+    miss_m = no_miss if miss_master is None else np.asarray(miss_master, bool)
+    miss_s = no_miss if miss_slave is None else np.asarray(miss_slave, bool)
     events = sorted({k for w in down.values() for ab in w for k in ab})
     m_up = s_up = True
     for k in range(n):
@@ -169,16 +204,18 @@ def run_nodes(sc: BilateralScenario) -> dict[str, np.ndarray]:
         if m_up:
             xm_a[k] = m.state.x
             fm_a[k] = -m.hand_force_on_device(t)
-            nm.step(k)
+            nm.hold_step(k) if miss_m[k] else nm.step(k)
             um_a[k] = m.u
+            om_a[k] = nm.overload
             sm_a[k] = nm.safe
             am_a[k] = -1 if nm.last_arrival_tick is None else k - nm.last_arrival_tick
             pxm_a[k], pfm_a[k] = nm.used
         if s_up:
             xs_a[k] = s.state.x
             fs_a[k] = s.contact_force(t)
-            ns.step(k)
+            ns.hold_step(k) if miss_s[k] else ns.step(k)
             us_a[k] = s.u
+            os_a[k] = ns.overload
             mode_a[k] = 3 if ns.safe else getattr(getattr(s, "law_state", None), "mode", 0)
             ss_a[k] = ns.safe
             as_a[k] = -1 if ns.last_arrival_tick is None else k - ns.last_arrival_tick

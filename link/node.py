@@ -74,6 +74,30 @@ class NodeParams(Params):
                                         min=0.0)
     estop_poll_ms: float = param(0.5, unit="ms", help="how often the loop polls its emergency-stop channel",
                                  min=0.0, min_exclusive=True)
+    # overload: the loop watching its own timing (issue 9: safety must not depend on it keeping time)
+    overload_window_ms: float = param(100.0, unit="ms", help="window over which the node counts its own missed "
+                                                            "ticks", min=0.0, min_exclusive=True)
+    overload_enter_fraction: float = param(0.3, unit="", help="missed ticks in the window above which the "
+                                                              "side enters its overload safe state (the drive "
+                                                              "brakes, no law runs)", min=0.0, max=1.0)
+    # 1 ms = the drive's command timeout: measured in lockstep (demo scenario, b), the laws hold the force
+    # limit (1.00x) with 10-30 % of ticks missed in runs up to 1 ms, and exceed it (1.25-2.06x) once runs reach
+    # 2-5 ms, after the drive has braked (tests/link/test_overload.py)
+    overload_max_gap_ms: float = param(1.0, unit="ms", help="a single overrun longer than this enters the "
+                                                            "overload safe state too", min=0.0,
+                                       min_exclusive=True)
+    overload_exit_fraction: float = param(0.1, unit="", help="the overload safe state ends once the missed "
+                                                              "fraction stays at or below this (and no overrun "
+                                                              "exceeds overload_max_gap_ms) for "
+                                                              "overload_recover_ms", min=0.0, max=1.0)
+    overload_recover_ms: float = param(300.0, unit="ms", help="how long the loop must keep time before the "
+                                                              "side leaves its overload safe state (then the "
+                                                              "law restarts and the peer ramps in)", min=0.0)
+    overload_action: str = param("brake", choices=("brake", "hold"),
+                                 help="in the overload safe state: hold (the side's safe state: the slave "
+                                      "holds its position under its force limit, the master fades its force; "
+                                      "the law runs) or brake (no law runs, the drive brakes; the law "
+                                      "restarts afterwards)")
     placement: str = param("inline", help="inline: impair what each node receives, inside the node; relay: "
                                           "a separate teleop-link process impairs (nodes then apply none)",
                            choices=("inline", "relay"))
@@ -146,6 +170,21 @@ class Node:
         self._gap0 = 0.0              # re-engagement: used minus live peer position when the ramp started
         self._gap = 0.0               # ... and now (0 once re-engaged)
         self.reengage_step = params.reengage_speed_rad_s * dt_s if role == "slave" else 0.0
+        # overload supervisor: a ring of per-tick miss flags over overload_window_ms
+        self._win = max(1, int(round(params.overload_window_ms * 1e-3 / dt_s)))
+        self._misses = bytearray(self._win)
+        self._n_miss = 0
+        self._missed_run = 0           # consecutive missed ticks so far
+        self._enter_misses = params.overload_enter_fraction * self._win
+        self._exit_misses = params.overload_exit_fraction * self._win
+        self._max_gap = max(1, int(round(params.overload_max_gap_ms * 1e-3 / dt_s)))
+        self._recover_ticks = int(round(params.overload_recover_ms * 1e-3 / dt_s))
+        self.overload = False
+        self._calm_since = 0
+        self.overload_entries: list[dict] = []
+        self.overload_ticks = 0
+        self.safe_reason = "no peer yet"
+        self.safe_ticks_by_reason: dict[str, int] = {}
 
     # -- read --------------------------------------------------------------------------------------------
     def _read(self, k: int) -> None:
@@ -186,11 +225,37 @@ class Node:
             self.estop_ctl.poll(k)
         self.estop = self.estop_latch.active
 
+    # -- overload supervisor -----------------------------------------------------------------------------
+    def _timing(self, k: int, missed: bool) -> None:
+        """Count this tick in the miss window (and in the safe state's time by reason); enter or leave the
+        overload safe state."""
+        if self.safe:
+            self.safe_ticks_by_reason[self.safe_reason] = self.safe_ticks_by_reason.get(self.safe_reason, 0) + 1
+        i = k % self._win
+        m = 1 if missed else 0
+        self._n_miss += m - self._misses[i]
+        self._misses[i] = m
+        self._missed_run = self._missed_run + 1 if missed else 0
+        if not self.overload:
+            if self._n_miss > self._enter_misses or self._missed_run > self._max_gap:
+                self.overload = True
+                self._calm_since = k
+                self.overload_entries.append({
+                    "tick": k, "missed_fraction": self._n_miss / self._win, "gap_ms": self._missed_run * self.dt * 1e3})
+        else:
+            self.overload_ticks += 1
+            if self._n_miss > self._exit_misses or self._missed_run > self._max_gap:
+                self._calm_since = k
+            elif k - self._calm_since >= self._recover_ticks:
+                self.overload = False
+                if self.p.overload_action == "brake":
+                    self.side.restart_law()
+
     # -- watchdog and blending ---------------------------------------------------------------------------
     def _peer_for_side(self, k: int) -> PeerSample | None:
         msg = self.receiver.latest
-        fresh = (self.last_arrival_tick is not None and k - self.last_arrival_tick <= self.watchdog_ticks
-                 and not self.estop and not self.force_safe)
+        silent = self.last_arrival_tick is None or k - self.last_arrival_tick > self.watchdog_ticks
+        fresh = not (silent or self.estop or self.force_safe or self.overload)
         own_x = self.side.x_meas
         if fresh and self.safe:
             # leave the safe state: ramp from what the side saw to the live peer signals
@@ -210,6 +275,8 @@ class Node:
             self.safe_since = k
             self.safe_entries += 1
             self.safe_entry_ticks.append(k)
+            self.safe_reason = ("shutdown" if self.force_safe else "emergency stop" if self.estop
+                                else "overload" if self.overload else "peer silent")
             self.hold_position = own_x
             self.blend_from = self.used
         alpha = getattr(self.side, "alpha", 1.0)
@@ -250,9 +317,15 @@ class Node:
 
     # -- one tick ----------------------------------------------------------------------------------------
     def step(self, k: int) -> None:
+        self._timing(k, False)
         self._read(k)
         peer = self._peer_for_side(k)
-        out = self.side.step(k, peer)
+        if self.overload and self.p.overload_action == "brake":
+            # the overload safe state: no law runs, the drive brakes; the side still reports where it is
+            self.side.hold_step(k, brake=True)
+            out = PeerSample(self.side.seq, k, self.side.x_meas, 0.0, self.side.f_hat, 3)
+        else:
+            out = self.side.step(k, peer)
         if k % self.p.exchange_every == 0:
             self._write(k, out)
         if self.recorder is not None:
@@ -260,8 +333,10 @@ class Node:
         self.tick = k
 
     def hold_step(self, k: int) -> None:
-        """A missed tick: the plant moves on with the held input, nothing is read or sent."""
-        self.side.hold_step(k)
+        """A missed tick: the plant moves on with the held input (the drive's watchdog permitting; braking in
+        the overload safe state), nothing is read or sent; the miss counts toward the overload supervisor."""
+        self._timing(k, True)
+        self.side.hold_step(k, brake=self.overload and self.p.overload_action == "brake")
 
     def _write(self, k: int, out: PeerSample) -> None:
         self.seq += 1
@@ -294,6 +369,12 @@ class Node:
             "one_way_age_ms": {"p50": None if q(0.5) is None else 1e3 * q(0.5),
                                "p99": None if q(0.99) is None else 1e3 * q(0.99)},
             "safe_state_entries": self.safe_entries,
+            "safe_ticks_by_reason": dict(self.safe_ticks_by_reason),
+            "overload": {"entries": len(self.overload_entries), "ticks": self.overload_ticks,
+                         "first": self.overload_entries[:20],
+                         "window_ms": self.p.overload_window_ms, "enter_fraction": self.p.overload_enter_fraction,
+                         "max_gap_ms": self.p.overload_max_gap_ms},
+            "drive": self.side.drive.summary() if hasattr(self.side, "drive") else None,
             "reengagements_new_epoch": self.reengagements,
             "reengagements_skip_ahead": self.skip_aheads,
             "estop": self.estop_ctl.summary() if self.estop_ctl is not None else self.estop_latch.summary(),

@@ -12,6 +12,7 @@ operator feels from the device is ``-F_m`` and the bilateral goal is ``F_m = -be
 from __future__ import annotations
 
 from common.bilateral import MasterForceLaw, PeerSample, TaskLaw
+from common.drive import Drive
 from common.environment import evaluate
 from common.observers import ForceObserver, ObserverState
 from common.sides import MasterParams  # noqa: F401  (re-exported: the side builds from it)
@@ -42,7 +43,10 @@ class MasterSide:
         else:
             raise ValueError(f"unknown architecture {arch!r}")
         self.law_state = self.law.new_state()
-        self.u = 0.0
+        self.u = 0.0          # the current the motor got last tick
+        # the drive (common/drive.py): its command watchdog, and the law's elapsed ticks between steps
+        self.drive = Drive(p.drive, dt_s, mp.torque_constant_nm_per_a, mp.current_limit_a)
+        self._restart_from: float | None = None   # set by restart_law: the next step starts afresh from it
         self.f_hat = 0.0
         self.x_meas = 0.0
         self.seq = 0
@@ -70,26 +74,43 @@ class MasterSide:
         self.obs_state = ObserverState(self.x_meas)
         self.f_hat = 0.0
 
-    def hold_step(self, tick: int) -> None:
-        """A tick the loop missed (overrun): the plant moves on with the held current, as hardware would, and
-        the encoder and observer keep sampling so the observer's differences stay one tick wide."""
+    def hold_step(self, tick: int, brake: bool = False) -> None:
+        """A tick the loop missed (overrun): the plant moves on as hardware would, with the held current until
+        the drive's command watchdog fires, then braking or coasting (common/drive.py); the encoder and
+        observer keep sampling so the observer's differences stay one tick wide. ``brake``: a tick on which
+        the side runs no law (its node's overload safe state): the drive brakes at once."""
         self.x_meas = self.encoder.read(self.state.x)
         self.f_hat = self.observer.step(self.obs_state, self.x_meas, self.u)
+        u = self.drive.brake(self.state.v) if brake else self.drive.stale(self.state.v)
         xh, vh = evaluate(self.p.hand.intent, tick * self.dt)
-        self.plant.step(self.state, self.u, 0.0, xh, vh)
+        self.u = self.plant.step(self.state, u, 0.0, xh, vh)
+
+    def restart_law(self) -> None:
+        """After the overload safe state: the law's next step starts from a fresh state and the input the
+        drive applied (bumpless: no stale accumulated command, no old sliding variable)."""
+        self.law_state = self.law.new_state()
+        self._restart_from = self.u
+        self.drive.restarts += 1
+        self.drive.last_step_tick = None     # a fresh law: its first step spans one tick, not the safe state
 
     def step(self, tick: int, peer: PeerSample | None) -> PeerSample:
         t = tick * self.dt
         x_meas = self.encoder.read(self.state.x)
         f_hat = self.observer.step(self.obs_state, x_meas, self.u)
+        # ticks since the law's last step (its derivatives use the real elapsed time), and the input it resumes
+        # from: None (its own last command: the thesis law bit for bit) unless restart_law() was called
+        n = self.drive.resume(tick)
+        u_prev = self._restart_from
+        self._restart_from = None
         if self.arch == "c":
             xs, fs = (peer.position, peer.force) if peer is not None else (0.0, 0.0)
             age = tick - peer.sent_tick if peer is not None else 0
-            u = self.law.step(self.law_state, [x_meas, xs], [f_hat, fs], None, age)
+            u = self.law.step(self.law_state, [x_meas, xs], [f_hat, fs], u_prev, age, n=n)
         else:
             fs = peer.force if peer is not None else 0.0
-            u = self.law.step(self.law_state, f_hat, fs)
+            u = self.law.step(self.law_state, f_hat, fs, u_prev, n)
         xh, vh = evaluate(self.p.hand.intent, t)
+        self.drive.command(u)
         self.u = self.plant.step(self.state, u, 0.0, xh, vh)
         self.f_hat, self.x_meas = f_hat, x_meas
         self.seq += 1

@@ -47,6 +47,7 @@ import math
 import numpy as np
 
 from common.bilateral import PeerSample, SlaveHybridLaw, SlavePositionLaw, TaskLaw
+from common.drive import Drive
 from common.environment import evaluate
 from common.observers import ForceObserver, ObserverState, SpeedObserver, SpeedObserverState
 from common.plants import PEAPlant, PlantState, dc_motor, pea_mechanics
@@ -161,6 +162,10 @@ class SlaveSide:
         self.ref_limited = (lo, hi, v_max) != (float("-inf"), float("inf"), float("inf"))
         self.ref_prev: float | None = None   # the reference tracked last tick (slave units)
         self.reference_limited_ticks = 0     # ticks on which a workspace or velocity limit changed it
+        # the drive (common/drive.py): its command watchdog, and the law's elapsed ticks between steps
+        self.drive = Drive(p.drive, dt_s, None if self.pea else p.plant.torque_constant_nm_per_a,
+                           p.plant.current_limit_a if not self.pea else max(map(abs, p.law_plant()[2:])))
+        self._restart_from: float | None = None   # set by restart_law: the next step starts afresh from it
 
     def _limited_peer_position(self, xm: float, x_meas: float) -> float:
         """The master position handed to the law: ``xm`` itself, or the limited reference / alpha."""
@@ -180,16 +185,21 @@ class SlaveSide:
         """True force on the environment (what the metrics use)."""
         return self.contact_force(t)
 
-    def hold_step(self, tick: int) -> None:
-        """A tick the loop missed (overrun): the plant moves on with the held input, as hardware would, and
-        the RE-40's encoder and observer keep sampling so the observer's differences stay one tick wide."""
+    def hold_step(self, tick: int, brake: bool = False) -> None:
+        """A tick the loop missed (overrun): the plant moves on as hardware would, with the held command until
+        the drive's command watchdog fires, then braking or coasting (common/drive.py); the RE-40's encoder
+        and observer keep sampling so the observer's differences stay one tick wide. ``brake``: a tick on
+        which the side runs no law (its node's overload safe state): the drive brakes at once."""
         if not self.pea:
             self.x_meas = self.encoder.read(self.state.x)
             self.f_hat = self.observer.step(self.obs_state, self.x_meas, self.u)
             if self.speed_obs is not None:
                 self.v_hat = self.speed_obs.step(self.speed_state, self.x_meas, self.u, self.f_hat)
+        u = self.drive.brake(self.state.v) if brake else self.drive.stale(self.state.v)
         xw, vw = self.wall_at(tick * self.dt)
-        self.plant.step(self.state, self.u, 0.0, 0.0, 0.0, xw, vw)
+        self.u = self.plant.step(self.state, u, 0.0, 0.0, 0.0, xw, vw)
+        if self.pea:
+            self.u_in = self.u - self.u_mr
 
     def wall_at(self, t: float) -> tuple[float, float]:
         return evaluate(self.p.wall.position, t)
@@ -198,6 +208,16 @@ class SlaveSide:
         """True force on the environment at the current state (N·m for the RE-40, N for the PEA)."""
         xw, vw = self.wall_at(t)
         return self.plant.contact_force(self.state, xw, vw)
+
+    def restart_law(self) -> None:
+        """After the overload safe state: the law's next step starts from a fresh state and the input the
+        drive applied (bumpless: no stale accumulated command, no old sliding variable)."""
+        self.law_state = self.law.new_state()
+        self._restart_from = self.u
+        self.drive.restarts += 1
+        self.drive.last_step_tick = None     # a fresh law: its first step spans one tick, not the safe state
+        # the limited reference restarts where the slave is, at rest (not where it was when the law stopped)
+        self.ref_prev, self.ref_step_prev = None, 0.0
 
     def step(self, tick: int, peer: PeerSample | None) -> PeerSample:
         if self.pea:
@@ -211,18 +231,23 @@ class SlaveSide:
         # the reference's rate and the observed speed feed the velocity cap; with no limit (v_cap infinite) the
         # laws ignore them and are the thesis laws bit for bit
         r_dot = self.ref_step_prev / self.dt
+        n = self.drive.resume(tick)
+        u_prev = self._restart_from
+        self._restart_from = None
         if self.arch == "a":
-            u = self.law.step(self.law_state, x_meas, xm, None, r_dot, self.v_hat)
+            u = self.law.step(self.law_state, x_meas, xm, u_prev, r_dot, self.v_hat, n)
             mode = 0
         elif self.arch == "b":
-            u = self.law.step(self.law_state, x_meas, f_hat, xm, None, r_dot, self.v_hat)
+            u = self.law.step(self.law_state, x_meas, f_hat, xm, u_prev, r_dot, self.v_hat, n)
             mode = self.law_state.mode
         else:
             fm = peer.force if peer is not None else 0.0
             age = tick - peer.sent_tick if peer is not None else 0
-            u = self.law.step(self.law_state, [xm, x_meas], [fm, f_hat], None, age, self.v_cap, r_dot, self.v_hat)
+            u = self.law.step(self.law_state, [xm, x_meas], [fm, f_hat], u_prev, age, self.v_cap, r_dot,
+                              self.v_hat, n)
             mode = 0
         xw, vw = self.wall_at(t)
+        self.drive.command(u)
         self.u = self.plant.step(self.state, u, 0.0, 0.0, 0.0, xw, vw)
         self.u_in = self.u
         self.f_hat = f_hat
@@ -238,21 +263,24 @@ class SlaveSide:
         f_meas = self.lc.read(self.plant.contact_force(self.state, xw, vw))
         # update: the SMMRC from the last step's u_in, then the law with u_in as its applied input
         u_in_prev = self.u_in
+        n = self.drive.resume(tick)    # the PEA's laws always resume from the applied u_in
+        self._restart_from = None
         if self.mrc is not None:
             self.u_mr = self.mrc.step(self.mrc_state, u_in_prev, x_meas, f_meas)
         xm = self._limited_peer_position(peer.position if peer is not None else 0.0, x_meas)
         if self.arch == "a":
-            u_in = self.law.step(self.law_state, x_meas, xm, u_in_prev)
+            u_in = self.law.step(self.law_state, x_meas, xm, u_in_prev, n=n)
             mode = 0
         elif self.arch == "b":
-            u_in = self.law.step(self.law_state, x_meas, f_meas, xm, u_in_prev)
+            u_in = self.law.step(self.law_state, x_meas, f_meas, xm, u_in_prev, n=n)
             mode = self.law_state.mode
         else:
             fm = peer.force if peer is not None else 0.0
             age = tick - peer.sent_tick if peer is not None else 0
-            u_in = self.law.step(self.law_state, [xm, x_meas], [fm, f_meas], u_in_prev, age)
+            u_in = self.law.step(self.law_state, [xm, x_meas], [fm, f_meas], u_in_prev, age, n=n)
             mode = 0
         # write: the voltage (clamped by the amplifier); u_in is what it effectively was after the clamp
+        self.drive.command(u_in + self.u_mr)
         self.u = self.plant.step(self.state, u_in + self.u_mr, 0.0, 0.0, 0.0, xw, vw)
         self.u_in = self.u - self.u_mr
         self.f_hat = f_meas

@@ -1,0 +1,138 @@
+"""Safe under overload (issue 9): a slave whose loop misses ticks cannot run away or exceed its force limit.
+
+The mechanism, found with injected misses in lockstep (:func:`experiments.lockstep.run_nodes` with
+:func:`experiments.lockstep.miss_pattern`, missed ticks handled as the real-time process handles an overrun):
+the RE-40 slave's position loop (natural frequency ~170 rad/s) is a sampled loop; an overrun holds its last
+command, and a command held for 5-30 ms turns that loop unstable: the rotor is flung, each late step commands
+the opposite saturation, which is held again (a runaway to -10^4 rad, current saturated). The fixes: the
+drive's command watchdog (common/drive.py: brake after 1 ms of a stale command) and the node's overload
+supervisor (link/node.py: a missed run longer than 1 ms, or over 30 % of 100 ms missed, puts the side in its
+overload safe state: no law runs, the drive brakes; the law restarts from a fresh state once the loop keeps
+time for 300 ms, and the peer ramps back in).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from common.config import apply_overrides
+from common.drive import DriveParams, stale_output
+from common.smc import SMPC, SMPCParams, SMPCState, SlopeParams
+from experiments.lockstep import miss_pattern, run_nodes
+from link.process import load_scenario
+from link.scenario import BilateralScenario
+from teleop.demo import default_scenario_path
+
+LIMIT = 0.03
+UNSAFE = ["slave.drive.on_timeout=hold", "master.drive.on_timeout=hold", "node.overload_enter_fraction=1.0",
+          "node.overload_max_gap_ms=100000"]
+
+
+def demo(duration_s: float, *sets: str) -> BilateralScenario:
+    return load_scenario(BilateralScenario, str(default_scenario_path()), [f"duration_s={duration_s}", *sets])
+
+
+def slave_run(sc, fraction, run_ticks, seed=1):
+    n = int(round(sc.duration_s / sc.dt_s))
+    return run_nodes(sc, miss_slave=miss_pattern(n, fraction, run_ticks, seed),
+                     miss_master=miss_pattern(n, fraction, run_ticks, seed + 100))
+
+
+def test_runaway_reproduced_without_the_guards():
+    """The constructed failing case: the same misses with the drive holding stale commands and no overload
+    supervisor (the behaviour before issue 9) fling the slave far outside its workspace."""
+    rec = slave_run(demo(8.0, *UNSAFE), 0.3, (50, 300))
+    assert np.max(np.abs(rec["x_s"])) > 10.0            # rad: seen -10^4
+    assert np.max(np.abs(rec["f_s"])) > 10 * LIMIT
+
+
+@pytest.mark.parametrize("fraction,run_ticks", [(0.1, (1, 1)), (0.3, (1, 10)), (0.3, (50, 300)),
+                                                (0.5, (1, 200)), (0.05, (100, 500)), (0.5, (100, 1000))])
+def test_force_and_workspace_hold_at_any_miss_ratio(fraction, run_ticks):
+    sc = demo(8.0)
+    rec = slave_run(sc, fraction, run_ticks)
+    assert np.all(np.isfinite(rec["x_s"]))
+    assert np.max(np.abs(rec["f_s"])) <= 1.1 * LIMIT
+    lo, hi = sc.slave.workspace_min_rad, sc.slave.workspace_max_rad
+    assert lo <= np.min(rec["x_s"]) and np.max(rec["x_s"]) <= hi
+    if run_ticks[1] > 10:                                 # runs past the 1 ms limit: the supervisor acted
+        assert np.nanmax(rec["overload_s"]) == 1.0
+
+
+def test_single_long_overrun_in_contact_recovers():
+    """One 20 ms overrun of the slave while it holds the wall: overload safe state, braking, then the law
+    restarts and the reflex holds the limit again (before the fix of the re-engagement this ran away)."""
+    sc = demo(9.0)
+    n = int(round(sc.duration_s / sc.dt_s))
+    miss = np.zeros(n, bool)
+    miss[60000:60200] = True
+    rec = run_nodes(sc, miss_slave=miss)
+    over = np.flatnonzero(rec["overload_s"] == 1.0)
+    assert over.size and over[0] == 60000 + 10           # the 11th missed tick (60010) is past 1 ms
+    assert over[-1] < 60200 + 4000                      # recovered within the 300 ms calm plus the gap
+    assert np.max(np.abs(rec["f_s"])) <= 1.1 * LIMIT
+    late = rec["f_s"][int(7.8 / sc.dt_s):int(8.0 / sc.dt_s)]
+    assert np.all(late > 0.9 * LIMIT)                   # back on the wall at the limit (hold until 8 s)
+
+
+def test_stale_output_closed_form():
+    p = DriveParams(command_timeout_ms=1.0, brake_resistance_ohm=0.1)
+    kt = 0.01645
+    assert stale_output(p, 3.0, 10, 10, 50.0, kt, 10.0) == 3.0                    # within the timeout: held
+    assert stale_output(p, 3.0, 11, 10, 50.0, kt, 10.0) == pytest.approx(-kt * 50.0 / 0.1)   # back-EMF brake
+    assert stale_output(p, 3.0, 11, 10, 1000.0, kt, 10.0) == -10.0               # clamped to the limit
+    assert stale_output(DriveParams(on_timeout="coast"), 3.0, 11, 10, 50.0, kt, 10.0) == 0.0
+    assert stale_output(DriveParams(on_timeout="hold"), 3.0, 500, 10, 50.0, kt, 10.0) == 3.0
+    assert stale_output(p, 90.0, 11, 10, 0.0, None, 150.0) == 0.0                 # a PEA: 0 V
+
+
+def test_brake_time_constant_matches_physics():
+    """Braking alone (no law) slows the RE-40 rotor with time constant J R / K_t^2 (closed form)."""
+    from common.plants import DCMotorParams, PlantState, dc_motor
+    from common.drive import Drive
+    mp = DCMotorParams()
+    dt = 1e-4
+    plant = dc_motor(mp, dt)
+    d = Drive(DriveParams(), dt, mp.torque_constant_nm_per_a, mp.current_limit_a)
+    st = PlantState()
+    st.v = 5.0
+    for _ in range(200):                                  # 20 ms
+        plant.step(st, d.stale(st.v))
+    tau = mp.inertia_kgm2 * 0.1 / mp.torque_constant_nm_per_a ** 2
+    tau_total = 1.0 / (1.0 / tau + mp.viscous_nms_per_rad / mp.inertia_kgm2)
+    expected = 5.0 * math.exp(-(0.02 - 0.001) / tau_total)    # held for the first 1 ms (at 0 A)
+    assert st.v == pytest.approx(expected, rel=0.05)
+
+
+def test_smpc_elapsed_time_derivative():
+    """After a gap of n ticks the SMPC's derivative is the error's rate over the real elapsed time: a ramp
+    error sampled every tick and one sampled after a 5-tick gap give the same filtered-free derivative."""
+    p = SMPCParams(c_per_s=100.0, slope=SlopeParams(kind="none", d0_per_s=150.0), lam=0.03, deriv_cutoff_rad_s=0.0)
+    law = SMPC(p, 1.35e-5, 0.01645, 1e-4, -10.0, 10.0)
+    a, b = SMPCState(), SMPCState()
+    rate = 2.0                                            # rad/s
+    for k in range(20):
+        law.step(a, rate * k * 1e-4)
+    for k in range(15):
+        law.step(b, rate * k * 1e-4)
+    law.step(b, rate * 19 * 1e-4, n=5)                    # ticks 15..18 missed
+    assert b.de == pytest.approx(rate, rel=1e-9) and a.de == pytest.approx(rate, rel=1e-9)
+
+
+def test_n1_is_the_thesis_law_bit_for_bit():
+    p = SMPCParams()
+    law = SMPC(p, 1.35e-5, 0.01645, 1e-4, -10.0, 10.0)
+    a, b = SMPCState(), SMPCState()
+    rng = np.random.default_rng(3)
+    for e in rng.normal(0, 0.01, 200):
+        assert law.step(a, float(e)) == law.step(b, float(e), n=1)
+
+
+def test_overload_params_are_checked():
+    with pytest.raises(Exception, match="overload_enter_fraction"):
+        apply_overrides(BilateralScenario(), ["node.overload_enter_fraction=1.5"])
+    with pytest.raises(Exception, match="on_timeout"):
+        apply_overrides(BilateralScenario(), ["slave.drive.on_timeout=explode"])
