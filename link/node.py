@@ -230,7 +230,10 @@ class Node:
         """Count this tick in the miss window (and in the safe state's time by reason); enter or leave the
         overload safe state."""
         if self.safe:
-            self.safe_ticks_by_reason[self.safe_reason] = self.safe_ticks_by_reason.get(self.safe_reason, 0) + 1
+            r = ("shutdown" if self.force_safe else "emergency stop" if self.estop else "overload" if self.overload
+                 else "no peer yet" if self.last_arrival_tick is None else "peer silent")
+            self.safe_reason = r
+            self.safe_ticks_by_reason[r] = self.safe_ticks_by_reason.get(r, 0) + 1
         i = k % self._win
         m = 1 if missed else 0
         self._n_miss += m - self._misses[i]
@@ -275,8 +278,6 @@ class Node:
             self.safe_since = k
             self.safe_entries += 1
             self.safe_entry_ticks.append(k)
-            self.safe_reason = ("shutdown" if self.force_safe else "emergency stop" if self.estop
-                                else "overload" if self.overload else "peer silent")
             self.hold_position = own_x
             self.blend_from = self.used
         alpha = getattr(self.side, "alpha", 1.0)

@@ -49,6 +49,9 @@ FLUSH_S = 0.25
 #: this far behind (niced, busy sending to Rerun) before a row is dropped. 10 s = 100,000 rows, ~10 MB.
 LOG_RING_S = 10.0
 LOOP_PRIORITY = 80
+#: A side whose first tick comes later than this after the agreed tick 0 reports a late start (issue 9's goal:
+#: both sides within 100 ms of tick 0).
+LATE_START_MS = 100.0
 
 
 def build_parser(role: str) -> argparse.ArgumentParser:
@@ -59,7 +62,13 @@ def build_parser(role: str) -> argparse.ArgumentParser:
                     f"It runs its own plant simulation and its side of the scenario's architecture, exchanging "
                     f"state with the {other} process.",
         epilog="Separate hosts: run the slave with --listen tcp/0.0.0.0:7447 (or its address) and the master "
-               "with --connect tcp/SLAVE_HOST:7447. A Zenoh router works too: connect both to it.")
+               "with --connect tcp/SLAVE_HOST:7447; start them in either order: they agree on tick 0 over the "
+               "link (--wait-peer-s). Through the relay (--placement relay on both sides): the relay connects "
+               "to the slave (teleop-link --connect tcp/SLAVE_HOST:7447 --listen tcp/0.0.0.0:7448) and the "
+               "master connects to the relay (--connect tcp/RELAY_HOST:7448), never to the slave: Zenoh peers "
+               "do not route, so only master -> relay -> slave carries the traffic. Exit status: 0 ok; 2 bad "
+               "input or endpoint (one line); 3 no peer answered the handshake; 4 the run never heard its "
+               "peer or lost tick-log records.")
     p.add_argument("--scenario", metavar="FILE.toml", help="scenario file (a BilateralScenario; default: built-in)")
     p.add_argument("--set", dest="overrides", metavar="KEY=VALUE", action="append", default=[],
                    help="override one scenario key (repeatable); keys as in 'teleop sweep --keys'")
@@ -82,7 +91,10 @@ def build_parser(role: str) -> argparse.ArgumentParser:
                    help="spawn | connect[=URL] | save[=FILE] | off (default: save into the run folder)")
     p.add_argument("--recording-id", default=None, help="Rerun recording id shared by both sides")
     p.add_argument("--start-at", type=float, default=None, metavar="MONOTONIC_S",
-                   help="CLOCK_MONOTONIC time at which tick 0 starts (both sides on one host share it)")
+                   help="CLOCK_MONOTONIC time at which tick 0 starts (both sides on one host share it); "
+                        "default: agree on tick 0 with the peer over the link (a handshake, link/handshake.py)")
+    p.add_argument("--wait-peer-s", type=float, default=60.0, metavar="S",
+                   help="how long to wait for the peer's handshake before giving up with an error (default 60)")
     p.add_argument("--no-realtime", action="store_true", help="skip SCHED_FIFO / dma-latency setup")
     p.add_argument("--watchdog-ms", type=float, default=None, help="peer silence before the safe state "
                                                                     "(default 50 ms)")
@@ -177,6 +189,10 @@ def _run(role, build_side, scenario_cls, args) -> int:
     secure_extra, msg_key = load_secure(args.secure, role, args.session, listen, connect)
     _, warnings = build_zenoh_config(zcfg, secure_extra)
     k_master, k_slave = keys(args.session)
+    if not (args.wait_peer_s > 0 and math.isfinite(args.wait_peer_s)):
+        raise ConfigError(f"--wait-peer-s: must be a positive number of seconds, got {args.wait_peer_s!r}")
+    for ep in listen:
+        check_listen_endpoint(ep)
     # every input is checked: only now is anything created
     out.mkdir(parents=True, exist_ok=True)
     for w in warnings:
@@ -207,7 +223,27 @@ def _run(role, build_side, scenario_cls, args) -> int:
         pub = pub.replace("/state", "/raw")      # the relay forwards raw -> state with the impairment
     # pinning (cpu_plan): this loop on its own CPU, this process's Zenoh threads on the others
     plan = CpuPlan(None, None) if args.no_realtime else cpu_plan(role)
-    transport = ZenohTransport(zcfg, pub, sub, extra_config=secure_extra, thread_cpus=plan.zenoh)
+    try:
+        transport = ZenohTransport(zcfg, pub, sub, extra_config=secure_extra, thread_cpus=plan.zenoh)
+    except Exception as e:   # zenoh.ZError: a port taken meanwhile, an address not on this host, a bad config
+        telemetry.close()
+        eps = ", ".join([f"listen {x}" for x in listen] + [f"connect {x}" for x in connect]) or "no endpoint"
+        raise ConfigError(f"cannot open the Zenoh session ({eps}): {str(e).strip().splitlines()[0][:300]}") \
+            from None
+    from link.handshake import (Handshake, HandshakeError, HelloChannel, alive_key, declare_alive, hello_keys,
+                                relay_presence)
+    alive = declare_alive(transport._session, alive_key(args.session, role))
+    stop = threading.Event()
+
+    def on_signal(signum, frame):
+        stop.set()
+        interrupted.append(signal.Signals(signum).name)
+
+    interrupted: list[str] = []
+    signal.signal(signal.SIGINT, on_signal)
+    signal.signal(signal.SIGTERM, on_signal)
+    hs = Handshake(role, 0, HelloChannel(transport._session, *hello_keys(args.session, role,
+                                                                          node_params.placement)))
     from link.estop import Estop, ZenohKeyChannel, estop_key   # teleop/<session>/estop on the same session
     estop = Estop(ZenohKeyChannel(transport._session, estop_key(args.session)), key=msg_key)
     if not args.no_realtime:
@@ -216,25 +252,41 @@ def _run(role, build_side, scenario_cls, args) -> int:
     link_in = sc.link_params("to_master" if role == "master" else "to_slave")   # the scenario's faults included
     node = Node(role, side, node_params, transport, dt, link_in=link_in,
                 seed=(2 * sc.seed + (1 if role == "master" else 0)), key=msg_key, estop=estop)
-    stop = threading.Event()
-
-    def on_signal(signum, frame):
-        stop.set()
-
-    signal.signal(signal.SIGINT, on_signal)
-    signal.signal(signal.SIGTERM, on_signal)
+    hs.epoch = node.epoch
+    start_at = args.start_at
+    if start_at is None:
+        # agree on tick 0 with the peer (link/handshake.py), however late either process came up
+        eps = ", ".join([f"listening on {x}" for x in listen] + [f"connected to {x}" for x in connect])
+        where = f"on session {args.session!r} ({eps or 'no endpoint'})"
+        if node_params.placement == "relay":
+            where += ("; relay placement: the teleop-link relay must run, connected to the slave, with the master "
+                      "connected to the relay (master -> relay -> slave)")
+            where += "; " + relay_presence(transport._session, args.session)
+        print(f"teleop-{role}: waiting up to {args.wait_peer_s:g} s for the "
+              f"{'slave' if role == 'master' else 'master'} {where}", flush=True)
+        try:
+            start_at = hs.wait(args.wait_peer_s, where, stop)
+        except HandshakeError as e:
+            print(f"teleop-{role}: error: {e}", file=sys.stderr, flush=True)
+            telemetry.close()
+            transport.close()
+            (out / "summary.json").write_text(json.dumps(_jsonable({
+                "side": role, "pid": os.getpid(), "error": str(e), "ticks_run": 0, "ticks_logged": 0,
+                "messages_received": 0, "handshake": hs.summary(), "faults": [f"handshake: {e}"],
+                "commit": git_commit(), "versions": versions()}), indent=2))
+            return 3
+        print(f"teleop-{role}: peer epoch {hs.peer_epoch} heard, round trip "
+              f"{(hs.rtt or 0) * 1e3:.2f} ms; tick 0 in {start_at - time.monotonic():+.3f} s", flush=True)
     phase = 0.0 if role == "master" else 0.5 * dt
     clock = RealtimeClock(dt, phase_s=phase)
     period_ns = int(round(dt * 1e9))
     phase_ns = int(round(phase * 1e9))
-    if args.start_at is not None:
-        # wait until the shared start instant: both sides on one host count ticks from the same grid point,
-        # so their records line up tick by tick (the slave's deadlines sit half a period later)
-        while time.monotonic() < args.start_at - 0.002 and not stop.is_set():
-            time.sleep(min(0.01, max(0.0, args.start_at - time.monotonic())))
-        start_ns = -(-int(args.start_at * 1e9) // period_ns) * period_ns
-    else:
-        start_ns = None
+    # wait until the shared start instant: both sides count ticks from the same grid point, so their records
+    # line up tick by tick (the slave's deadlines sit half a period later)
+    while time.monotonic() < start_at - 0.002 and not stop.is_set():
+        hs.step()
+        time.sleep(min(0.005, max(0.0, start_at - time.monotonic())))
+    start_ns = -(-int(start_at * 1e9) // period_ns) * period_ns
     gc_freeze_after_setup()
     n_ticks = int(round(duration / dt))
     # every tick gets one record, a held one too (an overrun's missed deadlines, integrated with the held input:
@@ -266,6 +318,8 @@ def _run(role, build_side, scenario_cls, args) -> int:
         while k < n_ticks and not stop.is_set():
             state["late_us"] = (time.monotonic_ns() - clock.deadline_ns) * 1e-3
             node.step(k)
+            if k % 100 == 0:      # every 10 ms: answer a (re)starting peer's hello (a ring drain when idle)
+                hs.poll()
             clock.wait()
             k_next = (clock.deadline_ns - phase_ns - start_ns) // period_ns
             if k_next > k + 1:   # overrun: the plant moves on with the held input, each held tick recorded
@@ -301,21 +355,109 @@ def _run(role, build_side, scenario_cls, args) -> int:
         })
         recs, summary["log"] = telemetry.records()
         summary["ticks_logged"] = summary["log"].get("rows", 0)
-        if summary["ticks_logged"] != summary["ticks_run"]:
-            print(f"teleop-{role}: warning: the tick log {log_path} holds {summary['ticks_logged']} of the "
-                  f"{summary['ticks_run']} ticks run ({summary['log'].get('error') or tstats})", file=sys.stderr)
+        summary["handshake"] = hs.summary()
+        summary["start"] = {"tick0_monotonic_s": start_at, "first_tick": first_tick,
+                            "late_start_ms": first_tick * dt * 1e3}
+        summary["interrupted_by"] = interrupted[0] if interrupted else None
+        summary["faults"] = run_faults(summary, dt)
         if recs:
             np.savez(out / "records.npz", **recs)
             summary["metrics"] = side_metrics(role, recs, sc)
+            summary["metrics"]["faults"] = summary["faults"]
+        if alive is not None:
+            try:
+                alive.undeclare()
+            except Exception:
+                pass
+        hs.ch.close()
         transport.close()
         (out / "scenario.toml").write_text(dump_toml(to_dict(sc)))
         (out / "summary.json").write_text(json.dumps(_jsonable(summary), indent=2, allow_nan=False))
         print(f"teleop-{role}: {summary['ticks_run']} ticks, deadline misses "
               f"{100 * (summary['deadline_miss_ratio'] or 0):.1f} %, received {summary['messages_received']} "
               f"messages; summary: {out / 'summary.json'}", flush=True)
+        for f in summary["faults"]:
+            print(f"teleop-{role}: fault: {f}", file=sys.stderr, flush=True)
         if mode == "save" and path:
             print(f"teleop-{role}: Rerun recording {path} (open it with: rerun {path})", flush=True)
+    if summary["messages_received"] == 0:
+        print(f"teleop-{role}: error: the run never heard its peer (0 messages received)", file=sys.stderr)
+        return 4
+    if summary["ticks_logged"] != summary["ticks_run"]:
+        print(f"teleop-{role}: error: the tick log holds {summary['ticks_logged']} of the {summary['ticks_run']} "
+              f"ticks run", file=sys.stderr)
+        return 4
     return 0
+
+
+def run_faults(summary: dict, dt_s: float) -> list[str]:
+    """Everything that went wrong in a run, one line each (summary.json ``faults``, the console, the demo)."""
+    out = []
+    if summary.get("messages_received", 0) == 0:
+        out.append("never heard its peer (0 messages received)")
+    if summary.get("ticks_logged") != summary.get("ticks_run"):
+        out.append(f"tick log holds {summary.get('ticks_logged')} of {summary.get('ticks_run')} ticks run")
+    dropped = (summary.get("recorder_dropped") or 0)
+    if dropped:
+        out.append(f"telemetry ring dropped {dropped} rows")
+    start = summary.get("start") or {}
+    if start.get("late_start_ms", 0.0) > LATE_START_MS:
+        out.append(f"started {start['late_start_ms']:.1f} ms after tick 0 (first tick {start['first_tick']}): "
+                   f"this process came up after the agreed start")
+    for reason, ticks in sorted((summary.get("safe_ticks_by_reason") or {}).items()):
+        if reason == "shutdown":
+            continue
+        if reason == "no peer yet" and ticks * dt_s < 1.0:
+            continue                                      # the soft start's first data: normal
+        out.append(f"safe state {ticks * dt_s:.3f} s ({reason})")
+    ov = summary.get("overload") or {}
+    if ov.get("entries"):
+        out.append(f"overload safe state entered {ov['entries']} times ({ov['ticks'] * dt_s:.3f} s): the loop "
+                   f"missed more than {100 * ov['enter_fraction']:.0f} % of {ov['window_ms']:g} ms or an overrun "
+                   f"exceeded {ov['max_gap_ms']:g} ms")
+    if summary.get("interrupted_by"):
+        out.append(f"interrupted by {summary['interrupted_by']} at tick {summary.get('end_tick')} of "
+                   f"{summary.get('ticks_planned')}")
+    hs = summary.get("handshake") or {}
+    if hs.get("conflict_count"):
+        out.append(f"another peer of the same role announced itself {hs['conflict_count']} times (ignored)")
+    return out
+
+
+def check_listen_endpoint(ep: str) -> None:
+    """One clear error for a listen endpoint this host cannot take (a port in use, an address not here),
+    before Zenoh is opened: Zenoh's own outcomes for a taken port varied (a traceback, or a silent run without
+    a listener, or a second slave on the same port taking over the master's connection)."""
+    import errno
+    import socket
+    proto, _, addr = ep.partition("/")
+    if proto not in ("tcp", "tls") or ":" not in addr:
+        return                                   # other transports: Zenoh checks them
+    host, _, port_s = addr.rpartition(":")
+    host = host.strip("[]")
+    try:
+        port = int(port_s.split("#")[0])
+    except ValueError:
+        raise ConfigError(f"--listen {ep}: the port {port_s!r} is not a number") from None
+    if port == 0:
+        return
+    fam = socket.AF_INET6 if ":" in host else socket.AF_INET
+    with socket.socket(fam, socket.SOCK_STREAM) as s:
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        try:
+            s.bind((host, port))
+        except OSError as e:
+            if e.errno == errno.EADDRINUSE:
+                raise ConfigError(f"--listen {ep}: port {port} is already in use on {host} (another side or "
+                                  f"relay still running? 'ss -ltnp | grep {port}' shows who); choose another "
+                                  f"port") from None
+            if e.errno == errno.EADDRNOTAVAIL:
+                raise ConfigError(f"--listen {ep}: {host} is not an address of this host") from None
+            if e.errno == errno.EACCES:
+                raise ConfigError(f"--listen {ep}: no permission to listen on port {port}") from None
+            raise ConfigError(f"--listen {ep}: cannot listen there: {e.strerror}") from None
+        except socket.gaierror as e:
+            raise ConfigError(f"--listen {ep}: unknown host {host!r} ({e.strerror})") from None
 
 
 def stop_process(p, grace_s: float = 5.0) -> None:

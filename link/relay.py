@@ -290,6 +290,21 @@ def _run(args) -> int:
         return cb
 
     subs = [session.declare_subscriber(key, make_cb(name)) for name, key in raw.items()]
+    # the sides' start handshake (link/handshake.py) passes unimpaired: hello-raw/<role> -> hello/<role>
+    base = k.master.rsplit("/", 2)[0]
+    hello_pubs = {r: session.declare_publisher(f"{base}/hello/{r}", congestion_control=zenoh.CongestionControl.DROP)
+                  for r in ("master", "slave")}
+    hellos = {"master": 0, "slave": 0}
+
+    def on_hello(sample):
+        r = str(sample.key_expr).rsplit("/", 1)[-1]
+        if r in hello_pubs:
+            hellos[r] += 1
+            hello_pubs[r].put(sample.payload.to_bytes())
+
+    subs.append(session.declare_subscriber(f"{base}/hello-raw/*", on_hello))
+    from link.handshake import alive_key, declare_alive
+    alive = declare_alive(session, alive_key(args.session, "link"))
     cfg_key = f"teleop/{args.session}/link/config"
 
     def on_query(query):
@@ -328,10 +343,12 @@ def _run(args) -> int:
         queryable.undeclare()
         for s in subs:
             s.undeclare()
-        for p in pubs.values():
+        for p in list(pubs.values()) + list(hello_pubs.values()):
             p.undeclare()
+        if alive is not None:
+            alive.undeclare()
         session.close()
-        print("teleop-link: " + json.dumps(relay.describe()), flush=True)
+        print("teleop-link: " + json.dumps(dict(relay.describe(), hellos_forwarded=hellos)), flush=True)
     return 0
 
 

@@ -75,10 +75,10 @@ def run_demo(out: Path | None = None, scenario: str | None = None, overrides=(),
     endpoint = f"{'tls' if secure else 'tcp'}/127.0.0.1:{port}"
     rec_id = f"teleop-demo-{uuid.uuid4().hex[:8]}"
     session = f"demo{uuid.uuid4().hex[:8]}"
-    start_at = time.monotonic() + 4.0      # both processes start tick 0 at this instant
+    ready_at = time.monotonic() + 1.0      # the slave listens by then; the sides agree on tick 0 themselves
     if rerun is None:
         rerun = "spawn" if _viewer_available() else "save"
-    common = ["--scenario", scenario, "--session", session, "--recording-id", rec_id, "--start-at", repr(start_at)]
+    common = ["--scenario", scenario, "--session", session, "--recording-id", rec_id]
     for o in overrides:
         common += ["--set", o]
     if duration_s is not None:
@@ -96,25 +96,34 @@ def run_demo(out: Path | None = None, scenario: str | None = None, overrides=(),
         if role == "slave":
             time.sleep(0.3)
     if not quiet:
-        print(f"demo: slave pid {procs['slave'].pid} listening on {endpoint}, master pid {procs['master'].pid}; "
-              f"running {duration_s or 'the scenario duration'} s (Ctrl-C stops both)", flush=True)
-    keys = KeyControl.open(session, endpoint, secure, ready_at=start_at, quiet=quiet)
+        print(f"demo: session {session}: slave pid {procs['slave'].pid} listening on {endpoint}, master pid "
+              f"{procs['master'].pid} connected to it; they agree on tick 0 over the link, then run "
+              f"{duration_s or 'the scenario duration'} s (Ctrl-C stops both)", flush=True)
+        sec = f" --secure {secure}" if secure else ""
+        print(f"demo: emergency stop from another terminal: teleop estop --session {session} --connect {endpoint}"
+              f"{sec}   (clear: add --clear)", flush=True)
+    keys = KeyControl.open(session, endpoint, secure, ready_at=ready_at, quiet=quiet)
+    interrupted: list = []
     try:
-        rc = _wait(procs, timeout_s, keys.poll if keys is not None else time.sleep)
+        rc = _wait(procs, timeout_s, keys.poll if keys is not None else time.sleep, interrupted)
     finally:
         if keys is not None:
             keys.close()
     for f in logs.values():
         f.close()
-    return _report(out, procs, rc, quiet)
+    return _report(out, procs, rc, quiet, interrupted=bool(interrupted))
 
 
-def _wait(procs: dict, timeout_s: float, pause=time.sleep) -> dict:
+def _wait(procs: dict, timeout_s: float, pause=time.sleep, interrupted: list | None = None) -> dict:
+    """Wait for both sides; Ctrl-C interrupts both (SIGINT: they enter their safe state and flush) and is noted
+    in ``interrupted``."""
+    interrupted = [] if interrupted is None else interrupted
     end = time.monotonic() + timeout_s
     try:
         while time.monotonic() < end and any(p.poll() is None for p in procs.values()):
             pause(0.1)
     except KeyboardInterrupt:
+        interrupted.append(True)
         for p in procs.values():
             if p.poll() is None:
                 p.send_signal(signal.SIGINT)
@@ -154,7 +163,7 @@ def merged_records(out: Path, dt_s: float = 1e-4, n_ticks: int | None = None) ->
             "u_s": s["control/u"][is_], "mode": s["control/mode"][is_]}
 
 
-def _report(out: Path, procs: dict, rc: dict, quiet: bool) -> int:
+def _report(out: Path, procs: dict, rc: dict, quiet: bool, interrupted: bool = False) -> int:
     sums = {}
     for role in ("master", "slave"):
         try:
@@ -170,10 +179,17 @@ def _report(out: Path, procs: dict, rc: dict, quiet: bool) -> int:
         rec = merged_records(out, sc.dt_s, ran)
     except Exception:
         sc, rec = None, None
+    faults = {r: list((sums.get(r) or {}).get("faults") or ([] if sums.get(r) else ["no summary.json"]))
+              for r in ("master", "slave")}
+    if interrupted:
+        faults["demo"] = ["interrupted by Ctrl-C: metrics cover the part that ran and are not judged"]
     if rec is not None:
         try:
             metrics, units = bilateral_metrics(sc, rec)
-            (out / "metrics.json").write_text(json.dumps({"metrics": metrics, "units": units}, indent=2))
+            if interrupted:
+                metrics["stable"] = None
+            (out / "metrics.json").write_text(json.dumps({"metrics": metrics, "units": units, "faults": faults,
+                                                          "interrupted": interrupted}, indent=2, default=str))
         except Exception as e:  # a report problem must not hide the run
             metrics = {"error": str(e)}
     if not quiet:
@@ -182,7 +198,8 @@ def _report(out: Path, procs: dict, rc: dict, quiet: bool) -> int:
         for label, key in (("pid", "pid"), ("zenoh id", "zenoh_id"), ("messages sent", "messages_sent"),
                            ("messages received", "messages_received"), ("rejected", "messages_rejected"),
                            ("lost (sequence gaps)", "messages_lost"), ("deadline-miss ratio", "deadline_miss_ratio"),
-                           ("safe-state entries", "safe_state_entries")):
+                           ("ticks run", "ticks_run"), ("ticks logged", "ticks_logged"),
+                           ("first tick (late start)", "first_tick"), ("safe-state entries", "safe_state_entries")):
             row = []
             for role in ("master", "slave"):
                 v = (sums.get(role) or {}).get(key, "-")
@@ -201,6 +218,11 @@ def _report(out: Path, procs: dict, rc: dict, quiet: bool) -> int:
                     f"{e['kind']} at tick {e['tick']} ({e['source']}"
                     + (f", {e['latency_ms']:.2f} ms after the command" if e.get("latency_ms") is not None else "")
                     + ")" for e in events))
+        for role, lines in faults.items():
+            for line in lines:
+                print(f"FAULT {role}: {line}")
+        if not any(faults.values()):
+            print("faults: none (every tick logged, no late start, no safe state beyond the soft start)")
         if metrics and "error" not in metrics:
             print(f"bilateral (true signals, both sides aligned by tick): RMS position error "
                   f"{metrics['rms_position_error'] * 1e3:.2f} mrad, RMS force error {metrics['rms_force_error'] * 1e3:.2f}"
@@ -212,5 +234,7 @@ def _report(out: Path, procs: dict, rc: dict, quiet: bool) -> int:
             print("Rerun recordings (open all together: rerun " + " ".join(rrds) + ")")
         print(f"exit codes: master {rc.get('master')}, slave {rc.get('slave')}")
         print(f"run folder: {out}")
+    if interrupted:
+        return 130
     ok = all(v == 0 for v in rc.values()) and all(sums.values())
     return 0 if ok else 1
