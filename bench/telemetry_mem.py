@@ -9,8 +9,11 @@ channel) and handed to ``RerunSink.send``; saved to a file in a temporary folder
 samples after the first minute, and with ``--json FILE`` writes every sample. On a loaded machine rerun's
 writer falls behind and what is in flight shows up as growth; ``--settle`` flushes before each sample, and
 ``--replay N`` (N back-to-back sends, each flushed; RSS against the number of sends) takes time out entirely.
-Variant ``child`` instead starts a real ``TelemetryProcess`` (the production child), feeds its ring at 10 kHz
-from this process and samples the child's ``/proc/PID/status``. ``--list`` lists the variants.
+Variant ``child`` instead starts a real ``TelemetryProcess`` (the production children: the tick-log writer and the
+Rerun sender, ring of ``link.process.LOG_RING_S``), feeds its ring at 10 kHz from this process and samples each
+child's ``/proc/PID/status`` (the slope is of their sum; ``slope_mb_per_min_by_child`` each one's; note that a
+child's RSS includes the ring pages it has touched, so it rises over the first lap of the ring, ``LOG_RING_S``,
+then stays: keep ``--minutes`` well above it). ``--list`` lists the variants.
 
 Not a ``python -m bench`` module (no ``run``/``names``): it takes minutes per variant and measures memory only.
 Run variants concurrently if you like (they are not timing-sensitive), but under ``flock -s /tmp/teleop-rt.lock``.
@@ -64,7 +67,7 @@ VARIANTS: dict[str, tuple[dict[str, str], dict, str]] = {
     "interval-1s": ({}, {"interval_s": 1.0, "footer": True}, "batches every 1 s instead of 0.25 s (footer on)"),
     "nofooter-trim": ({}, {"footer": False, "malloc_trim": True},
                       "write_footer=False and malloc_trim(0) after each send"),
-    "child": ({}, {"child": True}, "the real TelemetryProcess child (recorder.py as it is), its RSS sampled"),
+    "child": ({}, {"child": True}, "the real TelemetryProcess children (recorder.py as it is), their RSS sampled"),
 }
 
 
@@ -247,28 +250,33 @@ def _replay(args, opts, sink, rr, cap, ring, libc) -> dict:
 
 
 def _run_child(args, out: Path) -> dict:
-    """The production child: a TelemetryProcess fed at 10 kHz from here, its RSS sampled from /proc/PID/status."""
+    """The production children: a TelemetryProcess fed at 10 kHz from here (its tick-log writer and its Rerun
+    sender), each child's RSS sampled from /proc/PID/status; ``samples`` is their sum."""
     from common.runtime.recorder import TelemetryProcess
-    from link.process import CHANNELS
+    from link.process import CHANNELS, LOG_RING_S
 
     dt = 1e-4
-    tp = TelemetryProcess(CHANNELS, capacity_ticks=int(10.0 / dt), dt_s=dt, interval_s=args.interval_s,
+    tp = TelemetryProcess(CHANNELS, capacity_ticks=int(LOG_RING_S / dt), dt_s=dt, interval_s=args.interval_s,
                           recording_id="mem-child", app_id="teleop", side="master", mode="save",
                           path=str(out / "master.rrd"), log_path=out / "master.ticklog")
-    pid = tp._proc.pid  # noqa: SLF001
-    print(f"child pid {pid}; warnings {tp.warnings}", flush=True)
+    pids = tp.pids
+    print(f"children {pids}; warnings {tp.warnings}", flush=True)
     t0 = time.monotonic()
     end = t0 + args.minutes * 60.0
     next_sample = t0
     samples = []
+    by_child: dict[str, list] = {name: [] for name in pids}
     done = 0
     n_ch = len(CHANNELS)
     while True:
         now = time.monotonic()
         if now >= next_sample:
-            r = rss_mb(pid)
-            samples.append((now - t0, r))
-            print(f"t={now - t0:7.1f}s child rss={r} MB stats={tp.stats()}", flush=True)
+            rss = {name: rss_mb(pid) for name, pid in pids.items()}
+            for name, r in rss.items():
+                by_child[name].append((now - t0, r))
+            total = None if any(r is None for r in rss.values()) else sum(rss.values())
+            samples.append((now - t0, total))
+            print(f"t={now - t0:7.1f}s children rss={rss} MB stats={tp.stats()}", flush=True)
             next_sample += args.sample_s
         if now >= end:
             break
@@ -284,8 +292,13 @@ def _run_child(args, out: Path) -> dict:
     t_close = time.perf_counter()
     final = tp.close()
     close_s = time.perf_counter() - t_close
+    slopes = {}
+    for name, ser in by_child.items():
+        after = [(t, r) for t, r in ser if r is not None and t >= 60.0]
+        slopes[name] = slope_per_min([t for t, _ in after], [r for _, r in after])
     files = sorted(out.rglob("*.rrd"))
     return {"samples": samples, "rows": done, "final": final, "close_s": close_s, "warnings": tp.warnings,
+            "slope_mb_per_min_by_child": slopes, "samples_by_child": by_child,
             "files": [(str(f), f.stat().st_size) for f in files]}
 
 
@@ -356,13 +369,18 @@ def main(argv: list[str] | None = None) -> int:
     summary = {"variant": args.variant, "minutes": args.minutes, "env": env, "opts": opts,
                "slope_mb_per_min": slope, "rss_first_min_mb": float(np.mean(first)) if first else None,
                "rss_last_min_mb": float(np.mean(last)) if last else None,
-               **{k: v for k, v in res.items() if k != "samples"}}
+               **{k: v for k, v in res.items() if k not in ("samples", "samples_by_child")}}
     print(json.dumps(summary, default=str), flush=True)
     print(f"RESULT {args.variant}: slope {slope if slope is None else round(slope, 3)} MB/min after the first minute "
           f"({len(after)} samples), rss {summary['rss_first_min_mb']:.1f} -> {summary['rss_last_min_mb']:.1f} MB",
           flush=True)
+    if "slope_mb_per_min_by_child" in res:
+        print(f"RESULT {args.variant} by child: " + ", ".join(
+            f"{k} {v if v is None else round(v, 3)} MB/min" for k, v in res["slope_mb_per_min_by_child"].items()),
+            flush=True)
     if args.json:
-        Path(args.json).write_text(json.dumps({**summary, "samples": res["samples"]}, default=str, indent=1))
+        Path(args.json).write_text(json.dumps({**summary, "samples": res["samples"],
+                                               "samples_by_child": res.get("samples_by_child")}, default=str, indent=1))
     return 0
 
 

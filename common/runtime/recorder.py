@@ -32,16 +32,26 @@ Where to send from: a ``send`` of 0.25 s (2500 rows x 12 channels) costs millise
 (measured 2-13 ms on a loaded 2-vCPU machine, 30 ms for the first), tens of 100 us periods. Inline in the loop
 thread it skips those ticks; from another thread of the same process it competes for the GIL. ``TelemetryProcess``
 takes it out of the process: the loop writes rows into a shared-memory ring (same ``record`` API and cost as
-``Recorder``) and a child process (SCHED_OTHER, niced) drains the ring into a ``RerunSink`` every ``interval_s``.
+``Recorder``) and child processes read it.
 
-The same child appends every row to the side's tick log (``log_path``; ``common.runtime.ticklog``) before it
-sends to Rerun, so nothing is written to disk from the loop's process either: a 2500-row chunk is ~260 kB, one
-``write`` (measured ~0.3-1 ms with its checksum, tens of periods if the loop did it). What the loop pays per tick
-is the ``record`` call alone. The child outlives its parent: when the parent dies (even by SIGKILL) it sees its
-parent id change, drains what is left in the ring into the log and exits, so a killed side's log ends at its last
-recorded tick; if the child itself is killed too, the log ends at its last chunk (at most ``interval_s`` plus one
-write earlier). It ignores SIGINT and SIGTERM (a Ctrl-C reaches the whole process group; the parent, which
-handles them, closes the child after its own safe-state tail, and the child would otherwise lose that tail).
+The tick log is the record of truth, Rerun is a view (issue 9: with one child doing both, Rerun sending fell
+behind on a loaded host beside a viewer, the ring filled and the loop dropped rows: the log lost the last seconds
+of 7 of 8 runs). So two children read the ring, each at its own pace. The **tick-log writer** (nice 0, never
+imports rerun) appends every row to the side's tick log (``log_path``; ``common.runtime.ticklog``) four times a
+second -- a 2500-row chunk is ~260 kB, one ``writev`` straight from the shared memory (~0.3-1 ms with its
+checksum, tens of periods if the loop did it) -- and only then frees the rows' slots: it is the only reader the
+loop can ever wait for, and it never waits behind Rerun. The **Rerun sender** (nice 10 once set up) never holds
+the ring: when it falls behind it decimates (every N-th row of its backlog) and skips rows the loop overwrote
+before it got to them, counting every row it did not send; the channel ``telemetry/rerun_stride`` shows the
+decimation in the viewer. What the loop pays per tick is the ``record`` call alone. A tick-log writer that dies or
+stalls is replaced (a watchdog thread of the loop's process, woken from ``record`` when the writer's heartbeat
+stands still), and at close whatever it left in the ring is appended by the loop's process itself (salvage).
+
+The children outlive their parent: when the parent dies (even by SIGKILL) the tick-log writer sees its parent id
+change, drains what is left in the ring into the log and exits, so a killed side's log ends at its last recorded
+tick; if the writer itself is killed too, the log ends at its last chunk (at most ``interval_s`` plus one write
+earlier). They ignore SIGINT and SIGTERM (a Ctrl-C reaches the whole process group; the parent, which handles
+them, closes the children after its own safe-state tail, and they would otherwise lose that tail).
 """
 
 from __future__ import annotations
@@ -381,8 +391,8 @@ class RerunSink:
                 )
             if self.mode == "save":
                 # wait until rerun has written this batch: a writer that falls behind (a starved, nice-10 child)
-                # then holds the rows in our bounded shared-memory ring, where an overflow is counted, instead
-                # of queueing them inside rerun, where they would show only as memory growth
+                # then shows as a backlog in our shared-memory ring, which TelemetryProcess's sender decimates
+                # and counts, instead of queueing inside rerun, where it would show only as memory growth
                 self._rec.flush(timeout_sec=self._flush_timeout_s)
             self.batches_sent += 1
             self.rows_sent += int(ticks.size)
@@ -416,7 +426,7 @@ class RerunSink:
             rrb.Vertical(
                 view("position", ["position"]),
                 view("force", ["force"]),
-                view("timing", ["timing", "link"]),
+                view("timing", ["timing", "link", "telemetry"]),
             ),
             rrb.TimePanel(timeline="time"),
             collapse_panels=False,
@@ -438,10 +448,38 @@ class RerunSink:
         self.close()
 
 
-# -- telemetry in a separate process ------------------------------------------------------------------------
+# -- telemetry in separate processes ------------------------------------------------------------------------
 
-_HDR_WORDS = 8  # int64: write index, read index, stop flag, rows sent, send errors, child state, rows logged, log errors
-_W, _R, _STOP, _SENT, _ERR, _STATE, _LOGGED, _LOGERR = range(8)
+#: int64 words at the start of the shared memory, before the ring's rows; each has one writer.
+_HDR_WORDS = 24
+(_W,            # the loop: rows placed in the ring (the index of the next row)
+ _R,            # tick-log writer: ring rows released to the loop, all of them in the log (never moves back)
+ _STOP,         # parent: 1 = drain what is left and exit
+ _SENT,         # Rerun sender: rows handed to Rerun
+ _ERR,          # Rerun sender: failed Rerun calls
+ _STATE,        # tick-log writer: 0 starting, 1 running, 2 done (the parent resets it to 0 for a restart)
+ _LOGGED,       # tick-log writer (the parent when it appends itself): rows in the log file
+ _LOGERR,       # tick-log writer: failed writes (each retried)
+ _RR,           # Rerun sender: ring rows it has gone past (sent or withheld)
+ _WITHHELD,     # Rerun sender: rows it went past without sending (decimated, overwritten before it got there)
+ _RSTATE,       # Rerun sender: 0 starting, 1 running, 2 done
+ _BEAT,         # tick-log writer: heartbeat, +1 every pass and every sleep slice
+ _LOG_MAXB,     # tick-log writer: the largest backlog (rows) it found at the start of a pass
+ _RR_MAXB,      # Rerun sender: the same for its own backlog
+ _STRIDE_MAX,   # Rerun sender: the largest decimation (rows gone past per row sent) of one pass, x1000
+ _RMODE,        # Rerun sender: what its sink does (index into _MODES; -1 until known)
+ _LOST,         # tick-log writer: rows known missing from the log (a log cut short behind its writer's back)
+ ) = range(17)
+
+#: Rows per tick-log chunk at most (a writer catching up after a stall writes several): 6.8 MB at 12 channels.
+_LOG_CHUNK_ROWS = 1 << 16
+#: The children sleep in slices this long (heartbeat, prompt stop).
+_SLICE_S = 0.05
+#: A tick-log writer that died or stalled is replaced this many times; after that the parent writes the log.
+_MAX_RESTARTS = 3
+#: Rerun channel (under /<side>/) with the decimation of each batch: rows the sender went past per row it sent
+#: (1 = every row). The blueprint's timing view shows it.
+STRIDE_CHANNEL = "telemetry/rerun_stride"
 
 
 def _ring_layout(n_channels: int) -> tuple[int, np.dtype]:
@@ -449,28 +487,60 @@ def _ring_layout(n_channels: int) -> tuple[int, np.dtype]:
     return 8 * (n_channels + 1), dtype
 
 
+def _ring_parts(mem: memoryview, base: int, row_bytes: int, cap: int, pos: int, n: int) -> list[memoryview]:
+    """The bytes of ring rows ``pos .. pos + n - 1`` in place: one slice, or two where the ring wraps."""
+    i0 = pos % cap
+    a = base + i0 * row_bytes
+    if i0 + n <= cap:
+        return [mem[a:a + n * row_bytes]]
+    return [mem[a:base + cap * row_bytes], mem[base:base + (i0 + n - cap) * row_bytes]]
+
+
 class TelemetryProcess:
-    """``Recorder``-like front end whose rows a child process sends to Rerun; the loop never calls Rerun.
+    """``Recorder``-like front end whose rows child processes append to the tick log and send to Rerun.
 
-    The loop thread calls ``record(tick, values)`` (one ``struct.pack_into`` into a shared-memory ring and an
-    index store, ~1 us). A child process started here (``python -c``, so nothing of the parent's ``__main__`` is
-    re-imported) attaches the ring, drops to SCHED_OTHER and nice 10, builds a ``RerunSink(**sink)`` and every
-    ``interval_s`` sends the rows written since its last pass, ``time`` = ``tick * dt_s``. When the child falls
-    ``capacity_ticks`` rows behind, ``record`` drops new rows and counts them in ``dropped``; the ring never grows.
+    The loop thread calls ``record(tick, values)``: one ``struct.pack_into`` into a shared-memory ring of
+    ``capacity_ticks`` rows and an index store, ~1 us, never a wait. Two child processes (``python -c``, so
+    nothing of the parent's ``__main__`` is re-imported) read the ring, each at its own pace:
 
-    Start it before ``realtime_setup()`` (a child forked from a SCHED_FIFO thread starts FIFO; it resets itself,
-    but only after the interpreter has started). Single producer: record from one thread. The ring relies on
-    x86-64's ordered stores (the row is written before the index that publishes it).
-    The constructor waits up to ``ready_timeout_s`` for the child's sink (0: do not wait; see ``wait_ready``).
-    ``close()`` lets the child drain and flush, then frees the ring; ``stats()`` reports rows sent and errors.
+    * the **tick-log writer** (``log_path`` given; SCHED_OTHER, nice 0 like the loop's other helpers, never
+      imports rerun) appends every row to the tick log every ``interval_s`` -- one ``writev`` straight from the
+      ring, ~1 ms -- and only then releases the rows' slots to the loop. It is the only reader the loop ever
+      waits for: the ring fills only if *it* falls ``capacity_ticks`` rows behind, and a row the loop then cannot
+      place is dropped and counted (``dropped``; the ring never grows). The log is the record of truth.
+    * the **Rerun sender** (``sink["mode"]`` not ``"off"``; SCHED_OTHER; nice 0 while it sets up, then nice 10,
+      all its threads; nice 0 again after the loop, for its last batch and flush) builds a ``RerunSink(**sink)``
+      and every ``interval_s`` sends the rows written since its last pass (``time`` = ``tick * dt_s``). It
+      never holds the ring: when it is more than ``rerun_max_lag_s`` behind (a loaded host, a viewer drawing
+      beside it) it decimates -- it sends every N-th row of its backlog, N chosen so one pass sends at most
+      ``rerun_max_lag_s`` of rows -- and rows the loop overwrote before it got to them are skipped. Every row it
+      went past without sending is counted (``rerun_withheld``), and each batch carries the channel
+      ``STRIDE_CHANNEL`` (rows gone past per row sent; 1 = all) so the viewer shows where it was decimated.
 
-    ``log_path``: also append every row to this tick log (created here, so a bad path fails at once with
-    ``OSError``; header ``meta`` = ``log_meta``). The child releases ring slots only once their rows are in the log;
-    if the child died, ``close()`` appends what is still in the ring itself (rows whose tick is above the log's
-    last one: ticks must increase), cutting off a torn tail first. ``stats()`` then adds ``logged`` (rows in the
-    log), ``log_errors`` (failed writes) and ``salvaged`` (rows the parent appended). ``sink`` may be
-    ``mode="off"``: the child then only logs (and never imports rerun). A saved recording is split into segment
-    files every ``sink["segment_s"]`` (``RerunSink``; default ``SEGMENT_S``): ``rrd_segments(path)`` lists them.
+    Failures of the tick-log writer: ``record`` looks at the writer's heartbeat every 1024 rows; when it has not
+    moved for ``stall_s`` (the writer died, was stopped, hangs), a watchdog thread of this process (created here,
+    so SCHED_OTHER and unpinned; it sleeps on an event until then) kills the writer, waits for it and starts a
+    new one, which cuts off a torn tail and resumes at the log's last row (the ring still holds every row after
+    it: the loop never overwrites an unreleased row). After ``_MAX_RESTARTS`` restarts the watchdog thread
+    appends the rows itself (one ``writev`` per pass, the GIL released while writing). At ``close()`` a writer
+    that does not finish (no heartbeat for ``stall_s``, or not done within a minute) is killed, and every row
+    still in the ring is appended by this process (salvage) before ``close`` returns. Restarts and salvage are
+    reported in ``warnings`` and ``stats()``. A child ignores SIGINT and SIGTERM (a Ctrl-C reaches the whole
+    process group; the parent closes them after its own safe-state tail) and outlives its parent: when the parent
+    dies (even by SIGKILL) the tick-log writer appends what is left in the ring and exits, so a killed side's log
+    ends at its last recorded tick.
+
+    Start it before ``realtime_setup()`` (a child or thread made from a SCHED_FIFO thread starts FIFO). Single
+    producer: record from one thread. The ring relies on x86-64's ordered stores (the row is written before the
+    index that publishes it). The constructor waits up to ``ready_timeout_s`` for the tick-log writer, then up to
+    ``rerun_ready_s`` for the Rerun sender (without a log: ``ready_timeout_s``; 0: do not wait; see
+    ``wait_ready``). ``close()`` lets them drain and flush, frees the ring and returns the final ``stats()``.
+
+    ``log_path``: the tick log, created here (a bad path fails at once with ``OSError``; header ``meta`` =
+    ``log_meta``). Without it there is no tick-log writer, the loop never waits for anyone and the ring only
+    feeds Rerun. ``sink`` may be ``mode="off"``: then there is no Rerun sender (and rerun is never imported). A
+    saved recording is split into segment files every ``sink["segment_s"]`` (``RerunSink``; default
+    ``SEGMENT_S``): ``rrd_segments(path)`` lists them.
     """
 
     def __init__(
@@ -484,144 +554,467 @@ class TelemetryProcess:
         ready_timeout_s: float = 30.0,
         log_path: str | os.PathLike | None = None,
         log_meta: Mapping | None = None,
+        rerun_max_lag_s: float = 1.0,
+        stall_s: float = 3.0,
+        rerun_ready_s: float = 10.0,
         **sink: object,
     ) -> None:
+        import threading
         from multiprocessing import shared_memory
 
         Recorder(channels, 1)  # validates the channel names
         if int(capacity_ticks) < 1 or not dt_s > 0 or not interval_s > 0:
             raise ValueError("capacity_ticks >= 1, dt_s > 0 and interval_s > 0 required")
+        if not (rerun_max_lag_s > 0 and stall_s > 0):
+            raise ValueError("rerun_max_lag_s > 0 and stall_s > 0 required")
         self.channels = tuple(channels)
         self.capacity = int(capacity_ticks)
+        self.dt_s = float(dt_s)
         self.dropped = 0
+        self.first_dropped_tick: int | None = None
+        self.logger_restarts = 0
         self.warnings: list[str] = []
-        row_bytes, _ = _ring_layout(len(self.channels))
-        self._row_bytes = row_bytes
-        self._pack = struct.Struct("<q" + "d" * len(self.channels)).pack_into
-        self._shm = shared_memory.SharedMemory(create=True, size=8 * _HDR_WORDS + row_bytes * self.capacity)
-        self._mem = self._shm.buf
-        self._hdr = np.ndarray((_HDR_WORDS,), dtype=np.int64, buffer=self._shm.buf)
-        self._hdr[:] = 0
-        self._base = 8 * _HDR_WORDS
-        self._w = 0
         self.log_path = None if log_path is None else str(log_path)
-        self._salvaged = 0
-        if self.log_path is not None:
+        if self.log_path is not None:  # first: a bad path fails before anything else exists
             from common.runtime.ticklog import TickLogWriter
 
             TickLogWriter.create(self.log_path, self.channels, dt_s=float(dt_s), meta=log_meta).close(fsync=False)
-        cfg = {"log": self.log_path,
-            "shm": self._shm.name, "channels": list(self.channels), "capacity": self.capacity, "dt_s": float(dt_s),
-            "interval_s": float(interval_s), "blueprint": bool(blueprint), "sink": sink, "parent": os.getpid(),
+        row_bytes, _ = _ring_layout(len(self.channels))
+        self._row_bytes = row_bytes
+        self._pack = struct.Struct("<q" + "d" * len(self.channels)).pack_into
+        self._base = 8 * _HDR_WORDS
+        size = self._base + row_bytes * self.capacity
+        self._shm = shared_memory.SharedMemory(create=True, size=size)
+        fd = getattr(self._shm, "_fd", -1)
+        if fd >= 0 and hasattr(os, "posix_fallocate"):
+            # reserve every page now: on a full /dev/shm (Docker's default is 64 MB) the loop would otherwise
+            # die of SIGBUS the first time it wrote to a page that cannot be had
+            try:
+                os.posix_fallocate(fd, 0, size)
+            except OSError as exc:
+                self._shm.close()
+                self._shm.unlink()
+                raise MemoryError(f"cannot reserve {size / 1e6:.1f} MB of shared memory for the telemetry ring "
+                                  f"({exc.strerror or exc}): /dev/shm is too small (Docker: shm_size)") from None
+        self._mem = self._shm.buf
+        self._hv = self._mem[:self._base].cast("q")   # the header words as Python ints (faster than numpy)
+        for i in range(_HDR_WORDS):
+            self._hv[i] = 0
+        self._hv[_RMODE] = -1
+        self._w = 0
+        self._salvaged = 0
+        self._log_maxb = 0
+        self._parent_writes = False
+        self._final: dict | None = None
+        self._mode = str(sink.get("mode", "off"))
+        self._cfg = {
+            "log": self.log_path, "shm": self._shm.name, "channels": list(self.channels),
+            "capacity": self.capacity, "dt_s": float(dt_s), "interval_s": float(interval_s),
+            "blueprint": bool(blueprint), "sink": sink, "parent": os.getpid(),
+            "rerun_max_lag_s": float(rerun_max_lag_s),
+            "stride_channel": STRIDE_CHANNEL if STRIDE_CHANNEL not in self.channels else None,
         }
-        import common  # the child imports this package from the same place
+        import common  # the children import this package from the same place
 
         env = dict(os.environ)
         root = str(Path(common.__file__).resolve().parent.parent)
         env["PYTHONPATH"] = root + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
-        self._proc = subprocess.Popen(
-            [sys.executable, "-c", "from common.runtime.recorder import _telemetry_main; _telemetry_main()",
-             json.dumps(cfg)],
-            env=env, stdin=subprocess.DEVNULL, close_fds=True,
-        )
-        self._flush_timeout_s = float(sink.get("flush_timeout_s", 2.0)) + 2 * float(interval_s) + 10.0
-        if ready_timeout_s > 0 and not self.wait_ready(ready_timeout_s):
-            self.warnings.append(f"telemetry child not ready after {ready_timeout_s} s (rows may be dropped)")
+        self._env = env
+        ring_s = self.capacity * self.dt_s
+        self._stall_s = min(float(stall_s), max(0.2, ring_s / 2))
+        self._start_grace_s = max(self._stall_s, min(30.0, ring_s / 2))   # a (re)starting writer imports numpy
+        self._interval_s = float(interval_s)
+        self._rerun_timeout_s = 2 * float(sink.get("flush_timeout_s", 2.0)) + 2 * float(interval_s) + 15.0
+        self._rerun_proc: subprocess.Popen | None = None
+        self._proc: subprocess.Popen | None = None      # the tick-log writer
+        self._beat = -1
+        self._beat_t = time.monotonic()
+        self._closing = False
+        self._wake = threading.Event()
+        self._wd_lock = threading.Lock()
+        self._wd: threading.Thread | None = None
+        try:
+            # the Rerun sender first: it is the one that needs ~1 s to import rerun, and bench.soak measures the
+            # first `_telemetry_main` child of a side
+            if self._mode != "off":
+                self._rerun_proc = self._spawn("rerun")
+            if self.log_path is not None:
+                self._proc = self._spawn("log")
+                self._wd = threading.Thread(target=self._watchdog, name="ticklog-watchdog", daemon=True)
+                old = threading.stack_size(1 << 20)   # it only waits and spawns; mlockall would pin 8 MB of stack
+                try:
+                    self._wd.start()
+                finally:
+                    threading.stack_size(old)
+        except BaseException:
+            self._kill_children()
+            self._free()
+            raise
+        self.record = self._record_logged if self.log_path is not None else self._record_free
+        # wait for the tick-log writer (imports numpy only: fast even on a loaded host), then for the Rerun
+        # sender at most rerun_ready_s (on an idle host it is up in ~1 s, so it imports rerun before the loop
+        # starts; beside a busy viewer that can take tens of seconds, and nothing needs to wait for it: the rows
+        # it could not read by then are counted as withheld). Without a log only the Rerun sender is waited for.
+        if ready_timeout_s > 0:
+            if self.log_path is not None and not self.wait_ready(ready_timeout_s, rerun=False):
+                self.warnings.append(f"tick-log writer not ready after {ready_timeout_s} s")
+            if self._rerun_proc is not None:
+                t = ready_timeout_s if self.log_path is None else min(ready_timeout_s, rerun_ready_s)
+                if not self.wait_ready(t, rerun=True) and self.log_path is None:
+                    self.warnings.append(f"telemetry child not ready after {t} s")
 
-    def wait_ready(self, timeout_s: float) -> bool:
-        """Block until the child has its sink up (it takes ~1 s to import rerun); False on timeout or exit."""
+    # -- children ------------------------------------------------------------------------------------------
+    def _spawn(self, role: str) -> subprocess.Popen:
+        return subprocess.Popen(
+            [sys.executable, "-c", "from common.runtime.recorder import _telemetry_main; _telemetry_main()",
+             role, json.dumps(self._cfg)],
+            env=self._env, stdin=subprocess.DEVNULL, close_fds=True,
+        )
+
+    @property
+    def pids(self) -> dict[str, int]:
+        """Process ids of the children: ``{"log": ..., "rerun": ...}`` (those that were started)."""
+        out = {}
+        if self._proc is not None:
+            out["log"] = self._proc.pid
+        if self._rerun_proc is not None:
+            out["rerun"] = self._rerun_proc.pid
+        return out
+
+    def wait_ready(self, timeout_s: float, rerun: bool = True) -> bool:
+        """Block until the tick-log writer runs and (``rerun``) the Rerun sender has its sink up (~1 s to import
+        rerun on an idle host); False on timeout or when one of them exited first."""
         end = time.monotonic() + timeout_s
+        procs = (self._proc, self._rerun_proc) if rerun else (self._proc,)
         while time.monotonic() < end:
-            if self._hdr[_STATE] >= 1:
+            hv = self._hv
+            log_ok = self._proc is None or hv[_STATE] >= 1
+            rr_ok = not rerun or self._rerun_proc is None or hv[_RSTATE] >= 1
+            if log_ok and rr_ok:
                 return True
-            if self._proc.poll() is not None:
+            if any(p is not None and p.poll() is not None for p in procs):
                 return False
             time.sleep(0.01)
         return False
 
-    def __len__(self) -> int:
-        return self._w - int(self._hdr[_R])
+    @property
+    def alive(self) -> bool:
+        return any(p is not None and p.poll() is None for p in (self._proc, self._rerun_proc))
 
-    def record(self, tick: int, values: Sequence[float]) -> bool:
-        """Append one row to the ring; False (counted in ``dropped``) when the child is a full ring behind."""
+    def __len__(self) -> int:
+        """Rows recorded and not yet in the log (without a log: not yet gone past by the Rerun sender)."""
+        return self._w - int(self._hv[_R if self.log_path is not None else _RR])
+
+    # -- the loop's side -----------------------------------------------------------------------------------
+    def _record_logged(self, tick: int, values: Sequence[float]) -> bool:
+        """Append one row to the ring; False (counted in ``dropped``) when the tick-log writer is a ring behind."""
         w = self._w
-        if w - self._hdr[_R] >= self.capacity:
-            self.dropped += 1
+        hv = self._hv
+        if w - hv[_R] >= self.capacity:
+            self._drop(tick)
             return False
         try:
             self._pack(self._mem, self._base + (w % self.capacity) * self._row_bytes, tick, *values)
         except struct.error as exc:
             raise ValueError(f"record expects an int tick and {len(self.channels)} floats: {exc}") from None
-        self._w = w = w + 1
-        self._hdr[_W] = w  # publish after the row is written
+        self._w = w + 1
+        hv[_W] = w + 1  # publish after the row is written
+        if not w & 1023:
+            self._watch(w)
         return True
 
-    @property
-    def alive(self) -> bool:
-        return self._proc is not None and self._proc.poll() is None
+    def _record_free(self, tick: int, values: Sequence[float]) -> bool:
+        """Append one row (no tick log: nobody to wait for; the Rerun sender skips what it finds overwritten)."""
+        w = self._w
+        try:
+            self._pack(self._mem, self._base + (w % self.capacity) * self._row_bytes, tick, *values)
+        except struct.error as exc:
+            raise ValueError(f"record expects an int tick and {len(self.channels)} floats: {exc}") from None
+        self._w = w + 1
+        self._hv[_W] = w + 1
+        return True
 
-    def stats(self) -> dict:
-        hdr = self._hdr
-        out = {"recorded": self._w, "sent": int(hdr[_SENT]) if hdr is not None else -1,
-               "errors": int(hdr[_ERR]) if hdr is not None else -1, "dropped": self.dropped,
-               "alive": self.alive}
-        if self.log_path is not None:
-            out.update({"logged": (int(hdr[_LOGGED]) if hdr is not None else -1) + self._salvaged,
-                        "log_errors": int(hdr[_LOGERR]) if hdr is not None else -1, "salvaged": self._salvaged})
-        return out
+    record = _record_logged  # replaced per instance in __init__
+
+    def _drop(self, tick: int) -> None:
+        if self.first_dropped_tick is None:
+            self.first_dropped_tick = int(tick)
+        self.dropped += 1
+        if not self.dropped & 1023:
+            self._watch(self._w)
+
+    def _watch(self, w: int) -> None:
+        """Every 1024 rows: note the backlog; wake the watchdog when the writer's heartbeat has stood still."""
+        hv = self._hv
+        b = w - hv[_R]
+        if b > self._log_maxb:
+            self._log_maxb = b
+        beat = hv[_BEAT]
+        now = time.monotonic()
+        if beat != self._beat:
+            self._beat, self._beat_t = beat, now
+        elif (now - self._beat_t >= (self._stall_s if hv[_STATE] else self._start_grace_s)
+              and not self._parent_writes and not self._wake.is_set()):
+            self._wake.set()
+
+    # -- the watchdog thread -------------------------------------------------------------------------------
+    def _watchdog(self) -> None:
+        while True:
+            self._wake.wait()
+            with self._wd_lock:
+                if self._closing:
+                    return
+                try:
+                    self._replace_writer()
+                except Exception as exc:  # noqa: BLE001 - the loop never sees it; close() salvages
+                    self.warnings.append(f"tick-log watchdog: {exc.__class__.__name__}: {exc}")
+                self._beat, self._beat_t = self._hv[_BEAT], time.monotonic()
+                self._wake.clear()
+                if self._closing:   # close() set the event just before the clear
+                    return
+                if not self._parent_writes:
+                    continue
+            self._parent_write_loop()
+            return
+
+    def _replace_writer(self) -> None:
+        """Kill the dead or stalled tick-log writer, reap it, start a new one (or write from here from now on)."""
+        old = self._proc
+        stale = time.monotonic() - self._beat_t
+        code = old.poll()
+        if code is None:
+            why = f"stalled (no heartbeat for {stale:.1f} s)"
+            old.kill()
+        else:
+            why = f"died (exit status {code})"
+        try:
+            old.wait(timeout=30)
+        except subprocess.TimeoutExpired:  # stuck in the kernel: try again after another stall_s
+            self.warnings.append(f"tick-log writer {why}, killed, but not gone after 30 s")
+            return
+        at = f"at row {self._hv[_R]} of {self._w}"
+        if self.logger_restarts < _MAX_RESTARTS:
+            self._hv[_STATE] = 0
+            try:
+                self._proc = self._spawn("log")
+                self.logger_restarts += 1
+                self.warnings.append(f"tick-log writer {why} {at}; restarted (restart {self.logger_restarts}), "
+                                     f"it resumes at the log's last row")
+                return
+            except OSError as exc:
+                why += f"; a new one could not be started ({exc})"
+        self._parent_writes = True
+        self._proc = None
+        self.warnings.append(f"tick-log writer {why} {at}; this process appends the rows to the log itself "
+                             f"from now on")
+
+    def _parent_write_loop(self) -> None:
+        """Degraded mode (the writer could not be kept running): append the ring's rows every interval_s."""
+        from common.runtime.ticklog import TickLogError, TickLogWriter
+
+        writer = None
+        failed = False
+        while not self._closing:
+            try:
+                if writer is None:
+                    writer = TickLogWriter.append_to(self.log_path)
+                self._append_from_ring(writer, 4096)
+            except (OSError, ValueError) as exc:
+                self._hv[_LOGERR] += 1
+                if not failed:
+                    failed = True
+                    self.warnings.append(f"appending to {self.log_path} failed ({exc}); retrying")
+            except TickLogError as exc:   # a corrupt log (damaged from outside): no point in rescanning it
+                self._hv[_LOGERR] += 1
+                self.warnings.append(f"cannot append to {self.log_path}: {exc}")
+                break
+            self._wake.wait(self._interval_s)
+        if writer is not None:
+            try:
+                writer.close(fsync=False)
+            except OSError:
+                pass
+
+    def _append_from_ring(self, writer, chunk_rows: int = _LOG_CHUNK_ROWS) -> int:
+        """Append the ring's rows after the log's last one with ``writer`` (which this process holds): rows
+        ``writer.rows_written + lost`` .. the loop's last; releases them to the loop; returns how many."""
+        hv = self._hv
+        pos = writer.rows_written + hv[_LOST]
+        r = hv[_R]
+        if pos < r:   # the log lost released rows behind its writers' back: they cannot come back
+            hv[_LOST] += r - pos
+            self.warnings.append(f"the tick log lacks {r - pos} rows it had held (rows {pos}..{r - 1})")
+            pos = r
+        elif pos > r:
+            hv[_R] = pos
+        done = 0
+        w = self._w
+        while pos < w:
+            n = min(w - pos, chunk_rows)
+            parts = _ring_parts(self._mem, self._base, self._row_bytes, self.capacity, pos, n)
+            try:
+                writer.write_buffers(n, parts)
+            finally:
+                for p in parts:
+                    p.release()
+            pos += n
+            done += n
+            hv[_R] = pos
+            hv[_LOGGED] = writer.rows_written
+            self._salvaged += n
+        return done
+
+    # -- closing ---------------------------------------------------------------------------------------------
+    def _finish_writer(self) -> bool:
+        """After STOP: wait for the tick-log writer while its heartbeat moves (or, every row written, while it
+        closes the file); kill it when it stalls. True when it is gone (reaped), so this process may write the
+        log."""
+        proc = self._proc
+        hv = self._hv
+        beat, t_beat = hv[_BEAT], time.monotonic()
+        hard = t_beat + max(60.0, 20 * self._stall_s)
+        killed = None
+        while proc.poll() is None:
+            now = time.monotonic()
+            b = hv[_BEAT]
+            if b != beat or hv[_R] >= self._w:    # every row is in the log: it is closing (fsync) the file
+                beat, t_beat = b, now
+            elif now - t_beat >= (self._stall_s if hv[_STATE] else self._start_grace_s):
+                killed = f"stalled at close (no heartbeat for {now - t_beat:.1f} s)"
+            if now > hard:
+                killed = "did not finish within a minute of close"
+            if killed:
+                proc.kill()
+                break
+            time.sleep(0.01)
+        try:
+            proc.wait(timeout=30)
+        except subprocess.TimeoutExpired:
+            self.warnings.append(f"tick-log writer {killed or 'still running'}: killed, but not gone after 30 s; "
+                                 f"its {self._w - hv[_R]} unwritten rows are not salvaged")
+            return False
+        if killed:
+            self.warnings.append(f"tick-log writer {killed}; killed")
+        elif proc.returncode != 0:
+            self.warnings.append(f"tick-log writer exited with {proc.returncode}")
+        return True
 
     def _salvage(self) -> None:
-        """After the child is gone: append the rows it had not logged (still in the ring) to the log."""
-        from common.runtime.ticklog import TickLogError, TickLogWriter, open_log
+        """The writer is gone: append every row still in the ring (after the log's last) to the log here."""
+        from common.runtime.ticklog import TickLogError, TickLogWriter
 
-        w, r = self._w, int(self._hdr[_R])
-        if w <= r:
-            return
-        _, dtype = _ring_layout(len(self.channels))
-        ring = np.ndarray((self.capacity,), dtype=dtype, buffer=self._shm.buf, offset=self._base)
-        idx = np.arange(r, w) % self.capacity
-        rows = ring[idx]
-        del ring
+        left = self._w - self._hv[_R]
         try:
-            log = open_log(self.log_path)
-            if log.n_rows:
-                rows = rows[rows["tick"] > log.rows["tick"][-1]]   # the child may have written them already
-            writer = TickLogWriter.append_to(self.log_path)
+            writer = TickLogWriter.append_to(self.log_path)   # cuts off a torn tail the writer left
             try:
-                self._salvaged += writer.write_rows(rows)
+                n = self._append_from_ring(writer)
             finally:
                 writer.close()
-            self.warnings.append(f"telemetry child left {w - r} rows unlogged; appended {len(rows)} to the log")
-        except (OSError, TickLogError) as exc:
-            self.warnings.append(f"could not append the child's unlogged rows to {self.log_path}: {exc}")
+            self.warnings.append(f"the tick-log writer left {left} rows unlogged; appended {n} to the log "
+                                 f"(the rest it had written)" if n != left else
+                                 f"the tick-log writer left {left} rows unlogged; appended {n} to the log")
+        except (OSError, TickLogError, ValueError) as exc:
+            self.warnings.append(f"could not append the {left} unlogged rows to {self.log_path}: {exc}")
 
-    def close(self) -> dict:
-        """Ask the child to drain, flush and exit (bounded wait, then terminate); free the ring. Idempotent."""
-        if self._proc is None:
-            return self._final
-        self._hdr[_STOP] = 1
+    def _finish_rerun(self) -> None:
+        """The loop is over: the sender may have nice 0 now (best effort: every thread of it, rerun's too) for its
+        last batch and the flush; a sender that never got its sink up gets a few seconds, then is killed."""
+        proc = self._rerun_proc
+        _renice(proc.pid, 0)
+        timeout = self._rerun_timeout_s if self._hv[_RSTATE] >= 1 else 5.0
         try:
-            self._proc.wait(timeout=self._flush_timeout_s)
+            proc.wait(timeout=timeout)
         except subprocess.TimeoutExpired:
-            self.warnings.append("telemetry child did not exit in time; terminated")
-            self._proc.terminate()
-            self._proc.wait(timeout=5)
-        if self._proc.returncode != 0:
-            self.warnings.append(f"telemetry child exited with {self._proc.returncode}")
-        if self.log_path is not None:
-            self._salvage()
-        final = self.stats()
-        final["alive"] = False
-        self._proc = None
-        self._hdr = None
+            self.warnings.append(f"Rerun sender did not finish within {timeout:.0f} s of close; killed "
+                                 f"(its last .rrd segment may lack its footer)")
+            proc.kill()
+            proc.wait(timeout=30)
+            return
+        if proc.returncode != 0:
+            self.warnings.append(f"Rerun sender exited with {proc.returncode}")
+
+    def _kill_children(self) -> None:
+        for p in (self._proc, self._rerun_proc):
+            if p is not None and p.poll() is None:
+                p.kill()
+                p.wait(timeout=30)
+
+    def _free(self) -> None:
+        self._hv.release()
+        self._hv = None
         self._mem = None
         try:
             self._shm.close()
             self._shm.unlink()
         except (BufferError, FileNotFoundError) as exc:
             self.warnings.append(f"shared memory cleanup: {exc}")
+
+    def stats(self) -> dict:
+        """Counters (see the keys below); after ``close()`` the final ones.
+
+        ``recorded`` rows placed in the ring; ``dropped`` rows the loop could not place (the tick-log writer a
+        whole ring behind; 0 unless it failed for longer than the ring holds), ``first_dropped_tick``;
+        ``ring_s`` the ring's span; ``alive`` whether a child runs. With a tick log: ``logged`` rows in the log,
+        ``unlogged`` = recorded - logged (0 after close), ``log_errors`` failed writes (retried),
+        ``backlog_log_max_s`` the tick-log writer's largest backlog, ``logger_restarts`` writers replaced after
+        dying or stalling, ``salvaged`` rows this process appended itself, ``salvage`` whether either happened.
+        Rerun: ``rerun_mode`` what the sender's sink does, ``sent`` rows sent, ``rerun_withheld`` rows not sent
+        (decimated or skipped; after close sent + withheld == recorded), ``rerun_stride_max`` the largest
+        decimation of one batch, ``backlog_rerun_max_s`` the sender's largest backlog, ``errors`` failed Rerun
+        calls."""
+        if self._final is not None:
+            return dict(self._final)
+        hv = self._hv
+        dt = self.dt_s
+        out = {"recorded": self._w, "dropped": self.dropped, "first_dropped_tick": self.first_dropped_tick,
+               "ring_s": self.capacity * dt, "alive": self.alive,
+               "rerun_mode": _MODES[hv[_RMODE]] if hv[_RMODE] >= 0 else ("off" if self._mode == "off" else None),
+               "sent": hv[_SENT], "rerun_withheld": hv[_WITHHELD], "rerun_stride_max": hv[_STRIDE_MAX] / 1000,
+               "backlog_rerun_max_s": hv[_RR_MAXB] * dt, "errors": hv[_ERR]}
+        if self.log_path is not None:
+            logged = hv[_LOGGED]
+            out.update({"logged": logged, "unlogged": self._w - logged, "log_errors": hv[_LOGERR],
+                        "backlog_log_max_s": max(hv[_LOG_MAXB], self._log_maxb) * dt,
+                        "logger_restarts": self.logger_restarts, "salvaged": self._salvaged,
+                        "salvage": bool(self._salvaged or self.logger_restarts or self._parent_writes)})
+            if hv[_LOST]:
+                out["lost"] = hv[_LOST]
+        return out
+
+    def close(self) -> dict:
+        """Let the children drain and flush (a stalled or dead tick-log writer is killed and its rows appended
+        here), free the ring; returns the final ``stats()``. Idempotent."""
+        if self._final is not None:
+            return dict(self._final)
+        hv = self._hv
+        hv[_STOP] = 1
+        self._closing = True
+        self._wake.set()
+        if self._wd is not None:
+            self._wd.join(timeout=120)   # a restart in progress finishes first
+        if self._proc is not None:
+            if self._finish_writer() and hv[_R] < self._w:
+                self._salvage()
+        elif self.log_path is not None and hv[_R] < self._w:
+            self._salvage()
+        if self._rerun_proc is not None:
+            self._finish_rerun()
+        final = self.stats()
+        final["alive"] = False
+        if self._rerun_proc is not None:
+            unread = self._w - hv[_RR]        # rows the sender never got to (it was killed, or its sink is off)
+            final["rerun_withheld"] += unread
+            if final["rerun_mode"] == "off" and self._mode != "off":
+                self.warnings.append(f"the Rerun sender's sink is off (see its warning above); "
+                                     f"{final['rerun_withheld']} rows not sent")
+        if self.dropped:
+            self.warnings.append(f"the loop dropped {self.dropped} rows from tick {self.first_dropped_tick} on: "
+                                 f"the tick-log writer was a whole ring ({final['ring_s']:.1f} s) behind")
+        if self.log_path is not None and final["unlogged"]:
+            self.warnings.append(f"{final['unlogged']} recorded rows are not in the tick log")
         self._final = final
-        return final
+        self._free()
+        return dict(final)
 
     def __enter__(self) -> TelemetryProcess:
         return self
@@ -630,76 +1023,179 @@ class TelemetryProcess:
         self.close()
 
 
+def _renice(pid: int, nice: int) -> None:
+    """Set the nice value of every thread of process ``pid`` (Linux: nice is per thread); ignore failures."""
+    try:
+        tids = os.listdir(f"/proc/{pid}/task")
+    except OSError:
+        return
+    for tid in tids:
+        try:
+            os.setpriority(os.PRIO_PROCESS, int(tid), nice)
+        except (OSError, ValueError):
+            pass
+
+
 def _telemetry_main() -> None:
-    """Child side of ``TelemetryProcess`` (argv[1]: JSON config)."""
+    """A child of ``TelemetryProcess``: argv[1] its role (``log`` or ``rerun``), argv[2] the JSON config."""
     from multiprocessing import resource_tracker, shared_memory
 
     import signal
 
-    cfg = json.loads(sys.argv[1])
+    role, cfg = sys.argv[1], json.loads(sys.argv[2])
     for sig in (signal.SIGINT, signal.SIGTERM):  # the parent ends this process (close, or its own death)
         signal.signal(sig, signal.SIG_IGN)
     try:
         os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
     except (AttributeError, OSError):
         pass
-    try:
-        os.nice(10)
-    except OSError:
-        pass
     shm = shared_memory.SharedMemory(name=cfg["shm"])
     try:  # attaching registers the segment with this process's tracker, which would unlink it at exit
         resource_tracker.unregister(shm._name, "shared_memory")  # noqa: SLF001
     except Exception:  # noqa: BLE001
         pass
-    channels, cap, dt_s = cfg["channels"], int(cfg["capacity"]), float(cfg["dt_s"])
-    row_bytes, dtype = _ring_layout(len(channels))
-    hdr = np.ndarray((_HDR_WORDS,), dtype=np.int64, buffer=shm.buf)
-    rows = np.ndarray((cap,), dtype=dtype, buffer=shm.buf, offset=8 * _HDR_WORDS)
-    log = None
-    if cfg.get("log"):
-        from common.runtime.ticklog import TickLogWriter
+    try:
+        (_log_child if role == "log" else _rerun_child)(cfg, shm)
+    finally:
+        try:
+            shm.close()
+        except BufferError:
+            pass
 
-        log = TickLogWriter.append_to(cfg["log"])
-    sink = RerunSink(**cfg["sink"])
-    if cfg["blueprint"]:
-        sink.send_blueprint()
-    hdr[_STATE] = 1
-    parent = int(cfg["parent"])
-    interval = float(cfg["interval_s"])
+
+def _sleep_slices(hv, interval: float, beat: bool) -> None:
+    """Sleep ``interval`` in slices (prompt stop); ``beat``: the tick-log writer's heartbeat goes on meanwhile."""
+    wake = time.monotonic() + interval
+    while not hv[_STOP] and time.monotonic() < wake:
+        time.sleep(min(_SLICE_S, interval))
+        if beat:
+            hv[_BEAT] += 1
+
+
+def _log_child(cfg: dict, shm) -> None:
+    """The tick-log writer: every row of the ring into the log, then its slot back to the loop."""
+    from common.runtime.ticklog import TickLogWriter
+
+    cap, base = int(cfg["capacity"]), 8 * _HDR_WORDS
+    row_bytes, _ = _ring_layout(len(cfg["channels"]))
+    mem = shm.buf
+    hv = mem[:base].cast("q")
+    parent, interval = int(cfg["parent"]), float(cfg["interval_s"])
+    log = TickLogWriter.append_to(cfg["log"])   # a killed predecessor's torn tail is cut off
+    pos = log.rows_written + hv[_LOST]          # the log's rows are the ring's rows 0 .. pos - 1
+    if pos < hv[_R]:
+        print(f"telemetry: the tick log lacks {hv[_R] - pos} rows it had held", file=sys.stderr, flush=True)
+        hv[_LOST] += hv[_R] - pos
+        pos = hv[_R]
+    elif pos > hv[_R]:
+        hv[_R] = pos                            # a predecessor wrote them but died before releasing them
+    hv[_LOGGED] = log.rows_written
+    hv[_STATE] = 1
+    reported = False
+    failed_at_stop = 0
     try:
         while True:
-            stop = bool(hdr[_STOP]) or os.getppid() != parent
-            w, r = int(hdr[_W]), int(hdr[_R])
-            if w > r:
-                i0, n = r % cap, w - r
-                chunk = rows[i0:i0 + n].copy() if i0 + n <= cap else np.concatenate((rows[i0:], rows[:(i0 + n) - cap]))
-                if log is not None:
-                    try:
-                        log.write_rows(chunk)
-                        hdr[_LOGGED] += n
-                    except OSError:
-                        hdr[_LOGERR] += 1
-                hdr[_R] = w  # the rows are copied (and logged): the producer may reuse their slots
-                batch = {name: chunk[f"c{j}"] for j, name in enumerate(channels)}
-                sink.send(batch, chunk["tick"], dt_s)
-                hdr[_SENT] += n
-                hdr[_ERR] = sink.errors
-            if stop:
-                if int(hdr[_W]) == int(hdr[_R]):
+            hv[_BEAT] += 1
+            stop = bool(hv[_STOP]) or os.getppid() != parent
+            w = hv[_W]
+            if w - pos > hv[_LOG_MAXB]:
+                hv[_LOG_MAXB] = w - pos
+            failed = False
+            while pos < w:
+                n = min(w - pos, _LOG_CHUNK_ROWS)
+                parts = _ring_parts(mem, base, row_bytes, cap, pos, n)
+                try:
+                    log.write_buffers(n, parts)
+                except OSError as exc:   # a full disk, say: the rows stay in the ring, retried next pass
+                    hv[_LOGERR] += 1
+                    failed = True
+                    if not reported:
+                        reported = True
+                        print(f"telemetry: writing {cfg['log']} failed ({exc}); retrying", file=sys.stderr,
+                              flush=True)
                     break
+                finally:
+                    for p in parts:
+                        p.release()
+                pos += n
+                hv[_LOGGED] = log.rows_written
+                hv[_R] = pos                # the rows are in the log: the loop may reuse their slots
+                hv[_BEAT] += 1
+            if stop:
+                if not failed and pos >= hv[_W]:
+                    break
+                failed_at_stop += failed
+                if failed_at_stop > 40:     # ~2 s of retries: leave the rest to the parent's salvage
+                    break
+                time.sleep(_SLICE_S)
                 continue
-            wake = time.monotonic() + interval
-            while not hdr[_STOP] and time.monotonic() < wake:  # sleep in slices so close() is prompt
-                time.sleep(min(0.05, interval))
+            _sleep_slices(hv, 0.5 if failed else interval, True)
     finally:
-        if log is not None:
-            try:
-                log.close(fsync=True)
-            except OSError:
-                hdr[_LOGERR] += 1
+        try:
+            log.close(fsync=True)
+        except OSError:
+            hv[_LOGERR] += 1
+        hv[_STATE] = 2
+        hv.release()
+
+
+def _rerun_child(cfg: dict, shm) -> None:
+    """The Rerun sender: what it can of the ring, decimated when behind, never holding the loop."""
+    channels, cap, dt_s = cfg["channels"], int(cfg["capacity"]), float(cfg["dt_s"])
+    base = 8 * _HDR_WORDS
+    _, dtype = _ring_layout(len(channels))
+    hv = shm.buf[:base].cast("q")
+    rows = np.ndarray((cap,), dtype=dtype, buffer=shm.buf, offset=base)
+    parent, interval = int(cfg["parent"]), float(cfg["interval_s"])
+    max_rows = max(1, int(round(float(cfg["rerun_max_lag_s"]) / dt_s)))
+    margin = cap // 8                        # rows close to being overwritten are not worth copying
+    stride_ch = cfg.get("stride_channel")
+    sink = RerunSink(**cfg["sink"])
+    try:
+        hv[_RMODE] = _MODES.index(sink.mode)
+        if not sink.enabled:
+            return
+        if cfg["blueprint"]:
+            sink.send_blueprint()
+        # set up at nice 0 (importing rerun is ~1-2 CPU seconds: at nice 10 beside a few busy processes it took
+        # more than a minute), send at nice 10: every thread, rerun's own included (nice is per thread on Linux)
+        _renice(os.getpid(), 10)
+        hv[_RSTATE] = 1
+        rr = hv[_RR]
+        while True:
+            stop = bool(hv[_STOP]) or os.getppid() != parent
+            w = hv[_W]
+            if w > rr:
+                if w - rr > hv[_RR_MAXB]:
+                    hv[_RR_MAXB] = w - rr
+                lo = max(rr, w - (cap - margin))
+                stride = -(-(w - lo) // max_rows)
+                idx = np.arange(lo, w, stride, dtype=np.int64)
+                chunk = rows[idx % cap]                     # a copy
+                oldest = hv[_W] - cap + 1                   # rows below it may have been overwritten meanwhile
+                if idx[0] < oldest:
+                    chunk = chunk[idx >= oldest]
+                sent = 0
+                if len(chunk):
+                    batch = {name: chunk[f"c{j}"] for j, name in enumerate(channels)}
+                    if stride_ch:
+                        batch[stride_ch] = np.full(len(chunk), (w - rr) / len(chunk))
+                    if sink.send(batch, chunk["tick"], dt_s):
+                        sent = len(chunk)
+                    if (w - rr) * 1000 // len(chunk) > hv[_STRIDE_MAX]:
+                        hv[_STRIDE_MAX] = (w - rr) * 1000 // len(chunk)
+                hv[_SENT] += sent
+                hv[_WITHHELD] += (w - rr) - sent
+                rr = w
+                hv[_RR] = rr
+                hv[_ERR] = sink.errors
+                del chunk, idx
+            if stop:
+                break
+            _sleep_slices(hv, interval, False)
+    finally:
         sink.close()
-        hdr[_ERR] = sink.errors
-        hdr[_STATE] = 2
-        del hdr, rows
-        shm.close()
+        hv[_ERR] = sink.errors
+        hv[_RSTATE] = 2
+        del rows
+        hv.release()

@@ -11,12 +11,15 @@ Layout (all integers little-endian)::
 
 ``header`` is ``{"format": "teleop-ticklog", "version": 1, "channels": [...], "dt_s": ..., "meta": {...}}``.
 A chunk's payload is ``n_rows`` packed rows ``int64 tick, float64 value per channel`` (the ring's own row
-layout: ``row_dtype(len(channels))``), so writing a chunk is one ``write`` of bytes already in memory and reading
-is ``np.frombuffer``. Each chunk goes out in a single ``write`` call; a writer killed in the middle of one leaves
-a *prefix* of it at the end of the file (a torn tail), which the reader drops and reports (``torn_bytes``). Any
-other damage (a bad chunk mark, a checksum that does not match, a header that does not parse) is a corrupt file:
-:class:`TickLogError` names the offset and what is wrong. The file is flushed to the kernel after every chunk
-(it survives the writer's death) but not fsync'ed (a power cut may lose the last seconds).
+layout: ``row_dtype(len(channels))``), so writing a chunk is one ``writev`` of bytes already in memory (the
+telemetry writer hands over the shared-memory ring's own bytes, in one or two pieces: no copy) and reading is
+``np.frombuffer``. Each chunk goes out in a single ``writev`` call; a writer killed in the middle of one leaves
+a *prefix* of it at the end of the file (a torn tail), which the reader drops and reports (``torn_bytes``); a
+write that fails (a full disk) is cut back to the last complete chunk, so the file stays readable and the rows
+can be written again. Any other damage (a bad chunk mark, a checksum that does not match, a header that does not
+parse) is a corrupt file: :class:`TickLogError` names the offset and what is wrong. The file is flushed to the
+kernel after every chunk (it survives the writer's death) but not fsync'ed (a power cut may lose the last
+seconds).
 
 Reading: ``read_log(path) -> {"tick": int64, channel: float64, ...}``; ``open_log(path)`` also gives the header,
 the torn-tail size and the chunk count; ``TickLogTail(path).poll()`` returns the rows appended since its last
@@ -79,7 +82,8 @@ class TickLogWriter:
     torn tail so the file stays readable. ``write_rows(rows)`` appends one chunk of ``row_dtype`` rows;
     ``write_columns({"tick": ..., channel: ...})`` builds them from columns. Not thread-safe."""
 
-    def __init__(self, fd: int, path: Path, channels: tuple[str, ...], header: dict, rows: int = 0) -> None:
+    def __init__(self, fd: int, path: Path, channels: tuple[str, ...], header: dict, rows: int = 0,
+                 end: int | None = None) -> None:
         self._fd = fd
         self.path = path
         self.channels = channels
@@ -87,6 +91,9 @@ class TickLogWriter:
         self.dtype = row_dtype(len(channels))
         self.rows_written = rows
         self.chunks_written = 0
+        # where the file ends after the last complete chunk: a failed write is cut back to it, so a full disk or
+        # an I/O error leaves no torn chunk in the middle of the file (the next write would make it corrupt)
+        self._end = os.fstat(fd).st_size if end is None else int(end)
 
     @classmethod
     def create(cls, path: str | os.PathLike, channels: Sequence[str], *, dt_s: float,
@@ -109,23 +116,52 @@ class TickLogWriter:
     @classmethod
     def append_to(cls, path: str | os.PathLike) -> TickLogWriter:
         path = Path(path)
-        log = open_log(path, with_rows=False)
+        log = open_log(path, with_rows=False, verify=False)   # a restarted writer resumes fast on a long log
         if log.torn_bytes:
             os.truncate(path, log.end_offset)
         fd = os.open(path, os.O_WRONLY | os.O_APPEND)
-        return cls(fd, path, tuple(log.channels), log.header, rows=log.n_rows)
+        return cls(fd, path, tuple(log.channels), log.header, rows=log.n_rows, end=log.end_offset)
 
     def write_rows(self, rows: np.ndarray) -> int:
         """Append ``rows`` (a ``row_dtype`` array, any length; 0 writes nothing) as one chunk; returns the count."""
-        if self._fd < 0:
-            raise ValueError("tick log writer is closed")
         if rows.dtype != self.dtype:
             raise ValueError(f"rows must have dtype {self.dtype}, got {rows.dtype}")
         n = int(rows.shape[0])
         if n == 0:
             return 0
-        payload = np.ascontiguousarray(rows).tobytes()
-        _write_all(self._fd, _CHUNK.pack(CHUNK_MARK, n, zlib.crc32(payload)) + payload)
+        return self.write_buffers(n, [np.ascontiguousarray(rows).view(np.uint8)])
+
+    def write_buffers(self, n_rows: int, parts: Sequence) -> int:
+        """Append one chunk of ``n_rows`` rows whose packed bytes are the concatenation of ``parts`` (bytes-like
+        objects, e.g. the two halves of a wrapped ring, written in place with one ``writev``: no copy). On an
+        error (a full disk, say) the file is cut back to its last complete chunk and the error raised: nothing
+        is counted, the caller may retry the same rows."""
+        if self._fd < 0:
+            raise ValueError("tick log writer is closed")
+        n = int(n_rows)
+        if n == 0:
+            return 0
+        views = [memoryview(p).cast("B") for p in parts]
+        try:
+            size = sum(v.nbytes for v in views)
+            if size != n * self.dtype.itemsize:
+                raise ValueError(f"{n} rows are {n * self.dtype.itemsize} bytes, the parts hold {size}")
+            crc = 0
+            for v in views:
+                crc = zlib.crc32(v, crc)     # releases the GIL for buffers over 5 kB
+            head = _CHUNK.pack(CHUNK_MARK, n, crc)
+            try:
+                _writev_all(self._fd, [head, *views])
+            except BaseException:
+                try:
+                    os.ftruncate(self._fd, self._end)
+                except OSError:
+                    pass
+                raise
+        finally:
+            for v in views:
+                v.release()
+        self._end += len(head) + size
         self.rows_written += n
         self.chunks_written += 1
         return n
@@ -163,6 +199,18 @@ def _write_all(fd: int, data: bytes) -> None:
     while view:
         n = os.write(fd, view)
         view = view[n:]
+
+
+def _writev_all(fd: int, bufs: list) -> None:
+    """``writev`` until every byte of ``bufs`` (byte memoryviews or bytes) is written (a short write continues)."""
+    bufs = [memoryview(b) for b in bufs if len(b)]
+    while bufs:
+        n = os.writev(fd, bufs)
+        while bufs and n >= bufs[0].nbytes:
+            n -= bufs[0].nbytes
+            bufs.pop(0)
+        if bufs and n:
+            bufs[0] = bufs[0][n:]
 
 
 @dataclasses.dataclass
@@ -223,8 +271,10 @@ def _parse_header(buf: bytes | memoryview, path: Path) -> tuple[dict, int]:
     return header, end
 
 
-def _scan(buf: memoryview, offset: int, row_bytes: int, path: Path) -> tuple[list[tuple[int, int]], int, int]:
-    """Complete chunks from ``offset``: ([(payload offset, rows)], end of the last complete chunk, torn bytes)."""
+def _scan(buf: memoryview, offset: int, row_bytes: int, path: Path,
+          verify: bool = True) -> tuple[list[tuple[int, int]], int, int]:
+    """Complete chunks from ``offset``: ([(payload offset, rows)], end of the last complete chunk, torn bytes).
+    ``verify=False``: check the checksum of the file's last chunk only (the structure is still checked)."""
     chunks = []
     size = len(buf)
     pos = offset
@@ -244,7 +294,7 @@ def _scan(buf: memoryview, offset: int, row_bytes: int, path: Path) -> tuple[lis
         end = start + n * row_bytes
         if end > size:
             return chunks, pos, size - pos          # the writer died inside this chunk's write: a torn tail
-        if zlib.crc32(buf[start:end]) != crc:
+        if (verify or end == size) and zlib.crc32(buf[start:end]) != crc:
             raise TickLogError(f"{path}: corrupt tick log: checksum mismatch in chunk {len(chunks)} at offset "
                                f"{pos} ({n} rows)")
         chunks.append((start, n))
@@ -252,8 +302,9 @@ def _scan(buf: memoryview, offset: int, row_bytes: int, path: Path) -> tuple[lis
     return chunks, pos, 0
 
 
-def open_log(path: str | os.PathLike, *, with_rows: bool = True) -> TickLog:
+def open_log(path: str | os.PathLike, *, with_rows: bool = True, verify: bool = True) -> TickLog:
     """Read a whole tick log. A torn last chunk is dropped (``torn_bytes``); anything else raises TickLogError.
+    ``verify=False`` (with ``with_rows=False``: to find where a log ends) skips the checksums but the last one's.
 
     The file is memory-mapped, so reading it costs one copy of its rows in memory (not two)."""
     path = Path(path)
@@ -268,7 +319,7 @@ def open_log(path: str | os.PathLike, *, with_rows: bool = True) -> TickLog:
         header, off = _parse_header(buf, path)
         channels = list(header["channels"])
         dtype = row_dtype(len(channels))
-        chunks, end, torn = _scan(buf, off, dtype.itemsize, path)
+        chunks, end, torn = _scan(buf, off, dtype.itemsize, path, verify or with_rows)
         n_rows = sum(n for _, n in chunks)
         rows = np.empty(n_rows if with_rows else 0, dtype=dtype)
         if with_rows:

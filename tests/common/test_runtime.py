@@ -505,40 +505,48 @@ def test_rerun_sink_off_and_spawn_fallback(rerun_env, monkeypatch):
 
 # -- TelemetryProcess ----------------------------------------------------------------------------------------
 
-def test_telemetry_process_sends_every_row_from_a_child(rerun_env):
+def _paced(tp, n, rows_per_burst=200, burst_s=0.02):
+    """Record rows 0 .. n-1 at about the loop's rate (bursts of ``rows_per_burst`` every ``burst_s``)."""
+    vals = tuple(float(j) for j in range(len(CHANNELS)))
+    t0 = time.monotonic()
+    for k in range(n):
+        assert tp.record(k, vals)
+        if k % rows_per_burst == rows_per_burst - 1:
+            time.sleep(max(0.0, t0 + (k + 1) / rows_per_burst * burst_s - time.monotonic()))
+
+
+def test_telemetry_process_sends_the_rows_from_a_child(rerun_env):
+    """Rerun only (no tick log): a child sends the rows; whatever it could not send in time is counted, never
+    waited for (sent + withheld == recorded, exactly), and the recording holds exactly the rows sent."""
     tmp_path, env = rerun_env
     path = tmp_path / "slave.rrd"
     tp = TelemetryProcess(CHANNELS, 4096, 1e-4, interval_s=0.02, blueprint=True,
                           recording_id="tp-rec", app_id="teleop_test", side="slave", mode="save", path=str(path))
-    assert tp.warnings == [] and tp.alive
-    vals = tuple(float(j) for j in range(len(CHANNELS)))
-    for k in range(12_000):
-        while not tp.record(k, vals):  # the ring is 4096 rows: wait for the child instead of dropping
-            tp.dropped -= 1
-            time.sleep(0.005)
+    assert tp.warnings == [] and tp.alive and set(tp.pids) == {"rerun"}
+    _paced(tp, 12_000)
     final = tp.close()
-    assert final == {"recorded": 12_000, "sent": 12_000, "errors": 0, "dropped": 0, "alive": False}
+    assert final["recorded"] == 12_000 and final["dropped"] == 0 and final["errors"] == 0
+    assert final["sent"] + final["rerun_withheld"] == 12_000 and final["sent"] > 6000, final
+    assert final["rerun_mode"] == "save" and final["alive"] is False and "logged" not in final
     assert tp.warnings == []
     assert _rerun(env, "rrd", "verify", str(path)).returncode == 0
     out = _rerun(env, "rrd", "print", "-v", str(path)).stdout
     assert "tp-rec" in out and "/slave/link/age_ms" in out
+    assert _scalar_rows(out)["/slave/link/age_ms"] == final["sent"]
     assert tp.close() == final  # idempotent
 
 
 def test_telemetry_process_child_writes_segments_holding_every_row(rerun_env):
-    from common.runtime.recorder import rrd_segments
+    from common.runtime.recorder import STRIDE_CHANNEL, rrd_segments
 
     tmp_path, env = rerun_env
     path = tmp_path / "master.rrd"
     tp = TelemetryProcess(CHANNELS, 20_000, 1e-4, interval_s=0.05, recording_id="tp-seg", app_id="teleop_test",
                           side="master", mode="save", path=str(path), segment_s=0.3)
-    vals = tuple(float(j) for j in range(len(CHANNELS)))
-    for k in range(12_000):
-        assert tp.record(k, vals)
-        if k % 1000 == 999:
-            time.sleep(0.1)
+    _paced(tp, 12_000, rows_per_burst=1000, burst_s=0.1)
     final = tp.close()
-    assert final["sent"] == 12_000 and final["errors"] == 0 and tp.warnings == []
+    assert final["sent"] + final["rerun_withheld"] == 12_000 and final["sent"] > 6000, final
+    assert final["errors"] == 0 and tp.warnings == []
     files = rrd_segments(path)
     assert len(files) >= 2
     assert _rerun(env, "rrd", "verify", *files).returncode == 0
@@ -546,17 +554,50 @@ def test_telemetry_process_child_writes_segments_holding_every_row(rerun_env):
     for f in files:
         for ent, n in _scalar_rows(_rerun(env, "rrd", "print", "-v", f).stdout).items():
             total[ent] = total.get(ent, 0) + n
-    assert total == {f"/master/{name}": 12_000 for name in CHANNELS}
+    assert total == {f"/master/{name}": final["sent"] for name in [*CHANNELS, STRIDE_CHANNEL]}
 
 
-def test_telemetry_process_drops_when_the_child_lags(rerun_env):
+def test_telemetry_process_never_waits_for_rerun(rerun_env):
+    """Without a tick log nobody holds the ring: a sender that does not keep up (here it reads once, at close)
+    gets what is still in the ring; the rest is withheld and counted, none dropped."""
     tmp_path, _ = rerun_env
     tp = TelemetryProcess(["a", "b"], 100, 1e-3, interval_s=30.0,
                           recording_id="tp2", app_id="teleop_test", side="master", mode="save",
                           path=str(tmp_path / "m.rrd"))
     t0 = time.monotonic()
-    accepted = sum(tp.record(k, (1.0, 2.0)) for k in range(1000))
-    assert accepted <= 100 + 1 and tp.dropped == 1000 - accepted  # at most one drain pass in between
+    assert all(tp.record(k, (1.0, 2.0)) for k in range(1000))
     final = tp.close()
-    assert final["sent"] == accepted and final["dropped"] == 1000 - accepted
+    assert final["dropped"] == 0 and final["recorded"] == 1000
+    assert 0 < final["sent"] <= 100 and final["sent"] + final["rerun_withheld"] == 1000, final
     assert time.monotonic() - t0 < 20.0  # close does not wait out the 30 s interval
+
+
+def test_telemetry_process_record_is_fast_and_does_not_allocate(tmp_path):
+    tp = TelemetryProcess(CHANNELS, 100_000, 1e-4, interval_s=0.25, mode="off", recording_id="fast",
+                          app_id="teleop_test", side="master", log_path=tmp_path / "f.ticklog")
+    try:
+        record = tp.record
+        vals = tuple(float(j) for j in range(len(CHANNELS)))
+        best = 1.0
+        k = 0
+        for _ in range(3):
+            t0 = time.perf_counter()
+            for _ in range(20_000):
+                record(k, vals)
+                k += 1
+            best = min(best, (time.perf_counter() - t0) / 20_000)
+            time.sleep(0.3)   # let the writer release the rows
+        assert best < 10e-6, best
+        tracemalloc.start()
+        try:
+            base, _ = tracemalloc.get_traced_memory()
+            for _ in range(20_000):
+                record(k, vals)
+                k += 1
+            after, _ = tracemalloc.get_traced_memory()
+        finally:
+            tracemalloc.stop()
+        assert after - base < 4096  # flat: no lasting allocation per record (the heartbeat check included)
+    finally:
+        final = tp.close()
+    assert final["dropped"] == 0 and final["logged"] == k

@@ -151,6 +151,53 @@ def test_writer_rejects_bad_input(tmp_path):
             w.write_rows(np.zeros(3, dtype=row_dtype(2)))
 
 
+def test_a_chunk_from_parts_equals_one_from_rows(tmp_path):
+    """write_buffers: a chunk whose bytes come in pieces (the two halves of a wrapped ring), written in place."""
+    rng = np.random.default_rng(3)
+    b = _batch(0, 300, rng)
+    rows = np.empty(300, dtype=row_dtype(len(CH)))
+    rows["tick"] = b["tick"]
+    for j, c in enumerate(CH):
+        rows[f"c{j}"] = b[c]
+    raw = memoryview(rows.view(np.uint8))
+    cut = 117 * rows.dtype.itemsize
+    with TickLogWriter.create(tmp_path / "a", CH, dt_s=1e-4) as w:
+        assert w.write_buffers(300, [raw[:cut], raw[cut:]]) == 300
+        with pytest.raises(ValueError, match="bytes"):
+            w.write_buffers(299, [raw])
+    with TickLogWriter.create(tmp_path / "b", CH, dt_s=1e-4) as w:
+        w.write_rows(rows)
+    assert (tmp_path / "a").read_bytes() == (tmp_path / "b").read_bytes()
+
+
+def test_a_failed_write_leaves_no_torn_chunk_behind(tmp_path, monkeypatch):
+    """A write that fails half-way (a full disk) is cut back, so the next chunk does not follow a torn one (which
+    would make the whole file corrupt) and the same rows can be written again."""
+    import errno
+
+    import common.runtime.ticklog as tl
+
+    p = tmp_path / "f.ticklog"
+    want = _write(p, sizes=(100,))
+    real = os.writev
+
+    def half_then_enospc(fd, bufs):
+        real(fd, [bytes(memoryview(bufs[0])[:10])])   # part of the chunk reaches the file, then the disk is full
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    rng = np.random.default_rng(4)
+    more = _batch(100, 50, rng)
+    with TickLogWriter.append_to(p) as w:
+        monkeypatch.setattr(tl.os, "writev", half_then_enospc)
+        with pytest.raises(OSError, match="No space"):
+            w.write_columns(more)
+        monkeypatch.setattr(tl.os, "writev", real)
+        assert w.rows_written == 100 and open_log(p).torn_bytes == 0
+        w.write_columns(more)
+    got = read_log(p)
+    assert _same(got, {k: np.concatenate([want[k], more[k]]) for k in want})
+
+
 def test_tail_follows_a_growing_log(tmp_path):
     p = tmp_path / "g.ticklog"
     tail = TickLogTail(p)
@@ -301,9 +348,9 @@ def _telemetry_child(pid: int) -> int:
             cmd = (d / "cmdline").read_bytes()
         except (OSError, ValueError, IndexError):
             continue
-        if ppid == pid and b"_telemetry_main" in cmd:
+        if ppid == pid and b"_telemetry_main" in cmd and b"\x00log\x00" in cmd:   # the tick-log writer
             return int(d.name)
-    raise AssertionError(f"no telemetry child of pid {pid}")
+    raise AssertionError(f"no tick-log writer child of pid {pid}")
 
 
 def _wait_gone(pid: int, timeout_s: float) -> None:
