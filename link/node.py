@@ -80,12 +80,14 @@ class NodeParams(Params):
     overload_enter_fraction: float = param(0.3, unit="", help="missed ticks in the window above which the "
                                                               "side enters its overload safe state (the drive "
                                                               "brakes, no law runs)", min=0.0, max=1.0)
-    # 1 ms = the drive's command timeout: measured in lockstep (demo scenario, b), the laws hold the force
-    # limit (1.00x) with 10-30 % of ticks missed in runs up to 1 ms, and exceed it (1.25-2.06x) once runs reach
-    # 2-5 ms, after the drive has braked (tests/link/test_overload.py)
-    overload_max_gap_ms: float = param(1.0, unit="ms", help="a single overrun longer than this enters the "
-                                                            "overload safe state too", min=0.0,
-                                       min_exclusive=True)
+    # measured in lockstep (demo scenario, b): the laws hold the force limit (1.00x) with 10-30 % of ticks missed
+    # in runs up to 1 ms (the drive's command timeout), and exceed it (1.25-2.06x) when runs of 2-5 ms come
+    # every few tens of ms; an isolated longer overrun is survivable only while it is short
+    overload_max_gap_ms: float = param(5.0, unit="ms", help="a single overrun longer than this enters the "
+                                                            "overload safe state", min=0.0, min_exclusive=True)
+    overload_max_timeouts: int = param(2, unit="", help="more overruns than this longer than the drive's "
+                                                        "command timeout within the window enter the overload "
+                                                        "safe state", min=0)
     overload_exit_fraction: float = param(0.1, unit="", help="the overload safe state ends once the missed "
                                                               "fraction stays at or below this (and no overrun "
                                                               "exceeds overload_max_gap_ms) for "
@@ -178,6 +180,8 @@ class Node:
         self._enter_misses = params.overload_enter_fraction * self._win
         self._exit_misses = params.overload_exit_fraction * self._win
         self._max_gap = max(1, int(round(params.overload_max_gap_ms * 1e-3 / dt_s)))
+        self._timeout_gap = side.drive.timeout_ticks if hasattr(side, "drive") else self._max_gap
+        self._timeouts: list[int] = []          # ticks at which overruns past the drive's timeout ended
         self._recover_ticks = int(round(params.overload_recover_ms * 1e-3 / dt_s))
         self.overload = False
         self._calm_since = 0
@@ -238,16 +242,21 @@ class Node:
         m = 1 if missed else 0
         self._n_miss += m - self._misses[i]
         self._misses[i] = m
+        if not missed and self._missed_run > self._timeout_gap:
+            self._timeouts.append(k)
         self._missed_run = self._missed_run + 1 if missed else 0
+        while self._timeouts and k - self._timeouts[0] >= self._win:
+            self._timeouts.pop(0)
         if not self.overload:
-            if self._n_miss > self._enter_misses or self._missed_run > self._max_gap:
+            if self._n_miss > self._enter_misses or self._missed_run > self._max_gap or \
+                    len(self._timeouts) > self.p.overload_max_timeouts:
                 self.overload = True
                 self._calm_since = k
                 self.overload_entries.append({
                     "tick": k, "missed_fraction": self._n_miss / self._win, "gap_ms": self._missed_run * self.dt * 1e3})
         else:
             self.overload_ticks += 1
-            if self._n_miss > self._exit_misses or self._missed_run > self._max_gap:
+            if self._n_miss > self._exit_misses or self._missed_run > self._timeout_gap or self._timeouts:
                 self._calm_since = k
             elif k - self._calm_since >= self._recover_ticks:
                 self.overload = False
@@ -374,7 +383,7 @@ class Node:
             "overload": {"entries": len(self.overload_entries), "ticks": self.overload_ticks,
                          "first": self.overload_entries[:20],
                          "window_ms": self.p.overload_window_ms, "enter_fraction": self.p.overload_enter_fraction,
-                         "max_gap_ms": self.p.overload_max_gap_ms},
+                         "max_gap_ms": self.p.overload_max_gap_ms, "max_timeouts": self.p.overload_max_timeouts},
             "drive": self.side.drive.summary() if hasattr(self.side, "drive") else None,
             "reengagements_new_epoch": self.reengagements,
             "reengagements_skip_ahead": self.skip_aheads,

@@ -11,9 +11,10 @@
    ``--secure DIR`` (:mod:`link.secure`) over mutual TLS with access control, every frame HMAC-signed;
 4. runs the :class:`link.node.Node` loop on an absolute-deadline clock (phase: master 0, slave half a period),
    integrating missed ticks after an overrun, recording one row per tick (held ticks too, ``timing/held`` = 1)
-   into a shared-memory ring that a telemetry child process drains four times a second into the tick log
-   ``--out/<role>.ticklog`` (``common.runtime.ticklog``: checksummed chunks, readable after a SIGKILL up to the
-   last chunk) and, unless ``--rerun off``, to Rerun (``send_columns``);
+   into a shared-memory ring read by two child processes: a tick-log writer that drains every row four times a
+   second into ``--out/<role>.ticklog`` (``common.runtime.ticklog``: checksummed chunks, readable after a
+   SIGKILL up to the last chunk; never dropped: it is the record of truth) and, unless ``--rerun off``, a
+   Rerun sender (``send_columns``) that never holds the ring and is decimated under load, counted;
 5. on SIGINT/SIGTERM or at the end of ``--duration-s``: enters its safe state for a moment, lets the child
    flush, writes ``summary.json`` (``ticks_run`` = ``ticks_logged`` = rows in the log, ticks ``first_tick`` ..
    ``end_tick - 1``) and ``records.npz`` (the log's columns) into ``--out``, closes the session, exits 0.
@@ -45,9 +46,11 @@ from link.node import Node
 CHANNELS = ("position/true", "position/measured", "position/peer", "force/peer", "force/true", "force/estimated",
             "control/u", "control/mode", "link/safe", "link/age_ms", "timing/lateness_us", "timing/held")
 FLUSH_S = 0.25
-#: The shared-memory ring between the loop and the telemetry child holds this much (s): the child may fall
-#: this far behind (niced, busy sending to Rerun) before a row is dropped. 10 s = 100,000 rows, ~10 MB.
-LOG_RING_S = 10.0
+#: The shared-memory ring between the loop and the telemetry children holds this much (s): the tick-log writer
+#: may fall this far behind, or be dead this long (its replacement resumes from the ring), before a row is
+#: dropped; the Rerun sender never holds it. 30 s = 300,000 rows, ~31 MB (reserved at start; fits Docker's
+#: 64 MB /dev/shm).
+LOG_RING_S = 30.0
 LOOP_PRIORITY = 80
 #: A side whose first tick comes later than this after the agreed tick 0 reports a late start (issue 9's goal:
 #: both sides within 100 ms of tick 0).
@@ -211,6 +214,8 @@ def _run(role, build_side, scenario_cls, args) -> int:
                                            "start_at": args.start_at})
     except OSError as e:
         raise ConfigError(f"--out: cannot create the tick log {log_path}: {e.strerror or e}") from None
+    except MemoryError as e:   # /dev/shm too small for the ring
+        raise ConfigError(str(e)) from None
     for w in child.warnings:
         print(f"teleop-{role}: warning: {w}", file=sys.stderr)
     telemetry = _Telemetry(child, log_path)
@@ -378,6 +383,11 @@ def _run(role, build_side, scenario_cls, args) -> int:
               f"messages; summary: {out / 'summary.json'}", flush=True)
         for f in summary["faults"]:
             print(f"teleop-{role}: fault: {f}", file=sys.stderr, flush=True)
+        for w in tstats.get("warnings", []):
+            print(f"teleop-{role}: warning: telemetry: {w}", file=sys.stderr)
+        if tstats.get("rerun_withheld"):
+            print(f"teleop-{role}: Rerun got {tstats['sent']} of {tstats['recorded']} rows (decimated under load; "
+                  f"the tick log has all {tstats.get('logged')})", flush=True)
         if mode == "save" and path:
             print(f"teleop-{role}: Rerun recording {path} (open it with: rerun {path})", flush=True)
     if summary["messages_received"] == 0:
@@ -412,9 +422,10 @@ def run_faults(summary: dict, dt_s: float) -> list[str]:
         out.append(f"safe state {ticks * dt_s:.3f} s ({reason})")
     ov = summary.get("overload") or {}
     if ov.get("entries"):
-        out.append(f"overload safe state entered {ov['entries']} times ({ov['ticks'] * dt_s:.3f} s): the loop "
-                   f"missed more than {100 * ov['enter_fraction']:.0f} % of {ov['window_ms']:g} ms or an overrun "
-                   f"exceeded {ov['max_gap_ms']:g} ms")
+        out.append(f"overload safe state entered {ov['entries']} times ({ov['ticks'] * dt_s:.3f} s; the loop "
+                   f"missed more than {100 * ov['enter_fraction']:.0f} % of {ov['window_ms']:g} ms, an overrun "
+                   f"exceeded {ov['max_gap_ms']:g} ms, or more than {ov['max_timeouts']} overruns outlasted the "
+                   f"drive's command timeout)")
     if summary.get("interrupted_by"):
         out.append(f"interrupted by {summary['interrupted_by']} at tick {summary.get('end_tick')} of "
                    f"{summary.get('ticks_planned')}")

@@ -6,8 +6,8 @@ the RE-40 slave's position loop (natural frequency ~170 rad/s) is a sampled loop
 command, and a command held for 5-30 ms turns that loop unstable: the rotor is flung, each late step commands
 the opposite saturation, which is held again (a runaway to -10^4 rad, current saturated). The fixes: the
 drive's command watchdog (common/drive.py: brake after 1 ms of a stale command) and the node's overload
-supervisor (link/node.py: a missed run longer than 1 ms, or over 30 % of 100 ms missed, puts the side in its
-overload safe state: no law runs, the drive brakes; the law restarts from a fresh state once the loop keeps
+supervisor (link/node.py: an overrun longer than 5 ms, more than two overruns past the drive's 1 ms timeout
+within 100 ms, or over 30 % of 100 ms missed, puts the side in its overload safe state: no law runs, the drive brakes; the law restarts from a fresh state once the loop keeps
 time for 300 ms, and the peer ramps back in).
 """
 
@@ -28,7 +28,7 @@ from teleop.demo import default_scenario_path
 
 LIMIT = 0.03
 UNSAFE = ["slave.drive.on_timeout=hold", "master.drive.on_timeout=hold", "node.overload_enter_fraction=1.0",
-          "node.overload_max_gap_ms=100000"]
+          "node.overload_max_gap_ms=100000", "node.overload_max_timeouts=1000000"]
 
 
 def demo(duration_s: float, *sets: str) -> BilateralScenario:
@@ -71,7 +71,7 @@ def test_single_long_overrun_in_contact_recovers():
     miss[60000:60200] = True
     rec = run_nodes(sc, miss_slave=miss)
     over = np.flatnonzero(rec["overload_s"] == 1.0)
-    assert over.size and over[0] == 60000 + 10           # the 11th missed tick (60010) is past 1 ms
+    assert over.size and over[0] == 60000 + 50           # the 51st missed tick (60050) is past 5 ms
     assert over[-1] < 60200 + 4000                      # recovered within the 300 ms calm plus the gap
     assert np.max(np.abs(rec["f_s"])) <= 1.1 * LIMIT
     late = rec["f_s"][int(7.8 / sc.dt_s):int(8.0 / sc.dt_s)]
