@@ -1,11 +1,12 @@
-"""Emergency stop: the command on the wire, the latch each side keeps, and its Zenoh channel.
+"""Emergency stop: the command on the wire, the latch each side keeps, and its two channels.
 
-Anyone who can reach a side's Zenoh endpoint can stop both sides (``teleop estop``, the demo's ``e`` key);
-only an explicit clear (``teleop estop --clear``, the demo's ``c`` key) releases them. A stopped side is in
-its safe state (:mod:`link.node`: the slave holds its position under its force limit, the master fades the
-force it renders to zero over ``fade_ms``); after the clear it ramps back in over ``ramp_ms`` (soft start).
+Anyone who can reach a side (its host-local stop socket, or its Zenoh endpoint) can stop both sides (``teleop
+estop``, the demo's ``e`` key); only an explicit clear (``teleop estop --clear``, the demo's ``c`` key) releases
+them. A stopped side is in its safe state (:mod:`link.node`: the slave holds its position under its force limit,
+the master fades the force it renders to zero over ``fade_ms``); after the clear it ramps back in over
+``ramp_ms`` (soft start).
 
-Frame (key ``teleop/<session>/estop``, :func:`estop_key`)
+Command frame (key ``teleop/<session>/estop``, :func:`estop_key`; or a datagram on a side's local socket)
     A msgpack array ``[3, schema, sender, event_id, command, issued_s, repeat]``, with a key followed by
     ``HMAC-SHA256(key, payload)`` (32 bytes: the layout of :mod:`common.messages`, so the secure profile signs
     it the same way). ``event_id`` (int, ``[1, 2**63 - 1]``) names one stop or clear; the tool takes it from
@@ -15,6 +16,14 @@ Frame (key ``teleop/<session>/estop``, :func:`estop_key`)
     counts re-sends of the same event (``[0, 2**31 - 1]``). :func:`decode_estop` checks all of it and raises
     :class:`common.messages.DecodeError` with a reason of :data:`common.messages.REASONS`; bad frames are
     counted by reason, never raised into the loop.
+
+Acknowledgement frame (from a side, same rules and key)
+    ``[4, schema, sender, event_id, command, latched, active]``: side ``sender`` (its role) received command
+    ``event_id``/``command``; after handling it the side's latch holds event ``latched`` and is stopped
+    (``active`` 1) or not (0). The side *applied* the command iff ``latched == event_id`` (a greater ``latched``:
+    a later command superseded it). A side acknowledges every command frame it accepts, on the channel it
+    came in by: on its local socket to the sender's address, on Zenoh on the estop key (and it forwards a
+    peer's acknowledgements once per distinct state, so a tool connected to one side hears both).
 
 The latch (:class:`EstopLatch`, pure: no clock, no I/O; times are passed in)
     * a command whose ``event_id`` is greater than the last one applied is applied (stop latches, clear
@@ -27,18 +36,32 @@ The latch (:class:`EstopLatch`, pure: no clock, no I/O; times are passed in)
     * every change is kept as an event ``{tick, kind, source, event_id, sender, latency_ms}`` for the
       side's summary.
 
-The channel (:class:`Estop`: latch + transport, polled by the loop)
-    ``poll(tick)`` drains the frames received since the last poll (a native ring: ~0.3 us when empty), applies
-    them and returns whether the stop is latched. A side forwards every command it newly applies, bytes
-    unchanged (a signature stays valid), on the same key: Zenoh peers do not route between their neighbours
-    (measured with 1.10: a tool connected to the slave is not heard by the master connected to the same
-    slave), so the slave forwards to the master and vice versa; duplicates end the echo. While stopped a side
-    re-publishes its latched command every ``republish_s`` (a restarted peer learns the event id and can then
-    be cleared), and after a clear it re-publishes the clear for ``clear_repeat_s``.
+The channels (:class:`Estop`: latch + channels, polled by the loop thread itself)
+    * the **host-local channel** (:class:`LocalChannel`): each side process binds a non-blocking ``AF_UNIX``
+      datagram socket ``<dir>/<session>.<role>.<pid>.sock`` (``dir``: :func:`local_dir`, ``$TELEOP_ESTOP_DIR``
+      or ``/tmp/teleop-estop-<uid>``, mode 0700). The loop drains it in ``poll`` itself (``poll(0)`` on the
+      socket: ~1 us when empty) and answers each command on it from the same thread (a non-blocking
+      ``sendto``; errors are counted, never raised). No other thread of the side is on this path, so Zenoh's
+      runtime threads (SCHED_OTHER) being starved by a loaded machine cannot delay it (issue 9: 30 s over
+      Zenoh under load). A directory shared between containers (a volume) makes it work across them too;
+    * the **Zenoh channel** (:class:`ZenohKeyChannel`, key ``teleop/<session>/estop`` on the side's own
+      session), for tools on other hosts: its subscriber is a native ring drained by ``poll`` (~0.3 us when
+      empty).
+
+    ``poll(tick)`` drains both, applies the commands and returns whether the stop is latched. A side forwards
+    every command it newly applies, bytes unchanged (a signature stays valid): on Zenoh (Zenoh peers do not
+    route between their neighbours, measured with 1.10: a tool connected to the slave is not heard by the
+    master connected to the same slave, so the slave forwards to the master and vice versa; duplicates end the
+    echo) and to the other sides of its session on the local directory. While stopped a side re-publishes its
+    latched command on Zenoh every ``republish_s`` (a restarted peer learns the event id and can then be
+    cleared), and after a clear it re-publishes the clear for ``clear_repeat_s``.
+    :func:`open_side_estop` builds a side's :class:`Estop` with both channels.
 
 Limitations: the latency figure needs both processes on one host (one ``CLOCK_MONOTONIC``); through a
 ``teleop-link`` relay (``placement = "relay"``) the estop frames are not relayed, and a side not directly
-connected to the tool learns the stop from its peer's flag only (one link delay later).
+connected to the tool learns the stop from its peer's flag only (one link delay later). The local channel is
+open to the processes that may write into its directory (by default the same user on the host); with a key
+(the secure profile) its frames must carry the HMAC like the Zenoh ones.
 """
 
 from __future__ import annotations
@@ -47,6 +70,9 @@ import dataclasses
 import hashlib
 import hmac
 import math
+import os
+import socket
+import stat
 import time
 from typing import Any
 
@@ -54,11 +80,15 @@ import msgpack
 
 from common.messages import MAC_LEN, MAX_SENDER_LEN, MIN_KEY_LEN, REASONS, DecodeError
 
-__all__ = ["ESTOP_TAG", "ESTOP_SCHEMA", "STOP", "CLEAR", "EstopCommand", "EstopLatch", "Estop", "ZenohKeyChannel",
-           "encode_estop", "decode_estop", "estop_key", "new_event_id"]
+__all__ = ["ESTOP_TAG", "ESTOP_ACK_TAG", "ESTOP_SCHEMA", "STOP", "CLEAR", "EstopCommand", "EstopAck", "EstopLatch",
+           "Estop", "ZenohKeyChannel", "LocalChannel", "EstopSender", "encode_estop", "decode_estop",
+           "encode_estop_ack", "decode_estop_ack", "try_decode_any", "estop_key", "new_event_id", "local_dir",
+           "find_local_sides", "open_side_estop"]
 
 ESTOP_TAG = 3
 """Type tag of an estop frame (after MASTER_TAG 1 and SLAVE_TAG 2 of common.messages)."""
+ESTOP_ACK_TAG = 4
+"""Type tag of a side's acknowledgement of an estop frame."""
 ESTOP_SCHEMA = 1
 """Schema version of the estop frame; bump on any change of its layout or meaning."""
 STOP = 1
@@ -68,6 +98,16 @@ MAX_ESTOP_FRAME_LEN = 256
 _FIELDS = 7
 _U63 = 2**63 - 1
 _U31 = 2**31 - 1
+SIDE_ROLES = ("master", "slave")
+LOCAL_DIR_ENV = "TELEOP_ESTOP_DIR"
+"""Environment variable naming the directory of the sides' local stop sockets (default /tmp/teleop-estop-UID)."""
+LOCAL_SUFFIX = ".sock"
+TOOL_PREFIX = ".tool-"
+"""A tool's own (reply) socket in the directory: ``.tool-<pid>-<hex>.sock`` (never a session name: those
+cannot start with a dot)."""
+_MAX_LOCAL_PER_POLL = 16      # datagrams taken per poll (the rest wait for the next poll: a flood cannot hold
+                              # the loop; the socket's queue is short, net.unix.max_dgram_qlen, 10 by default)
+_UNIX_PATH_MAX = 107
 
 
 def estop_key(session: str) -> str:
@@ -123,6 +163,46 @@ def _check_fields(v: list) -> None:
         raise DecodeError("out_of_range", f"estop.issued_s: must be in [0, 1e10] s, got {issued_s}")
 
 
+@dataclasses.dataclass(frozen=True, slots=True, kw_only=True)
+class EstopAck:
+    """A side's acknowledgement of one command (see the module docstring). ``applied``: its latch holds that
+    very event (a stop it is stopped by, a clear it is released by)."""
+
+    sender: str
+    event_id: int
+    command: int
+    latched: int
+    active: int
+    schema: int = ESTOP_SCHEMA
+
+    def __post_init__(self) -> None:
+        _check_ack_fields([self.schema, self.sender, self.event_id, self.command, self.latched, self.active])
+
+    @property
+    def applied(self) -> bool:
+        return self.latched == self.event_id
+
+    @property
+    def kind(self) -> str:
+        return _COMMANDS[self.command]
+
+
+def _check_ack_fields(v: list) -> None:
+    schema, sender, event_id, command, latched, active = v
+    if type(schema) is not int or schema != ESTOP_SCHEMA:
+        raise DecodeError("schema_version", f"estop ack: schema {schema!r:.40}, expected {ESTOP_SCHEMA}")
+    if type(sender) is not str:
+        raise DecodeError("field_type", f"estop ack.sender: expected a str, got {type(sender).__name__}")
+    if not (0 < len(sender) <= MAX_SENDER_LEN and sender.isascii() and sender.isprintable() and " " not in sender):
+        raise DecodeError("bad_sender", f"estop ack.sender: must be 1..{MAX_SENDER_LEN} visible ASCII characters")
+    for name, val, lo, hi in (("event_id", event_id, 1, _U63), ("command", command, STOP, CLEAR),
+                              ("latched", latched, 0, _U63), ("active", active, 0, 1)):
+        if type(val) is not int:
+            raise DecodeError("field_type", f"estop ack.{name}: expected an int, got {type(val).__name__}")
+        if not lo <= val <= hi:
+            raise DecodeError("out_of_range", f"estop ack.{name}: must be in [{lo}, {hi}], got {val}")
+
+
 def _mac(key: bytes, payload: bytes) -> bytes:
     return hmac.new(key, payload, hashlib.sha256).digest()
 
@@ -140,8 +220,16 @@ def encode_estop(cmd: EstopCommand, key: bytes | None = None) -> bytes:
     return payload if key is None else payload + _mac(bytes(key), payload)
 
 
-def decode_estop(frame: Any, key: bytes | None = None) -> EstopCommand:
-    """Decode and validate one frame; raises :class:`common.messages.DecodeError` (reason in REASONS)."""
+def encode_estop_ack(ack: EstopAck, key: bytes | None = None) -> bytes:
+    """The acknowledgement frame of ``ack`` (signed with ``key`` if given). Pure."""
+    _check_key(key)
+    payload = msgpack.packb([ESTOP_ACK_TAG, ack.schema, ack.sender, ack.event_id, ack.command, ack.latched,
+                             ack.active])
+    return payload if key is None else payload + _mac(bytes(key), payload)
+
+
+def _unpack(frame: Any, key: bytes | None) -> list:
+    """Length, signature and msgpack checks common to both frames: the array (not empty), or DecodeError."""
     if key is not None and not (type(key) in (bytes, bytearray) and len(key) >= MIN_KEY_LEN):
         raise DecodeError("bad_argument", f"the key must be bytes of length >= {MIN_KEY_LEN}")
     if type(frame) not in (bytes, bytearray, memoryview):
@@ -166,8 +254,10 @@ def decode_estop(frame: Any, key: bytes | None = None) -> EstopCommand:
         raise DecodeError("malformed", "top level must be an array")
     if not arr:
         raise DecodeError("field_count", "empty array")
-    if type(arr[0]) is not int or arr[0] != ESTOP_TAG:
-        raise DecodeError("wrong_type_tag", f"type tag {arr[0]!r:.40}, expected {ESTOP_TAG}")
+    return arr
+
+
+def _command(arr: list) -> EstopCommand:
     if len(arr) >= 2 and (type(arr[1]) is not int or arr[1] != ESTOP_SCHEMA):
         raise DecodeError("schema_version", f"estop: schema {arr[1]!r:.40}, expected {ESTOP_SCHEMA}")
     if len(arr) != _FIELDS:
@@ -181,10 +271,56 @@ def decode_estop(frame: Any, key: bytes | None = None) -> EstopCommand:
     return cmd
 
 
+def _ack(arr: list) -> EstopAck:
+    if len(arr) >= 2 and (type(arr[1]) is not int or arr[1] != ESTOP_SCHEMA):
+        raise DecodeError("schema_version", f"estop ack: schema {arr[1]!r:.40}, expected {ESTOP_SCHEMA}")
+    if len(arr) != _FIELDS:
+        raise DecodeError("field_count", f"estop ack: {len(arr)} elements, expected {_FIELDS}")
+    _check_ack_fields(arr[1:])
+    _, schema, sender, event_id, command, latched, active = arr
+    ack = object.__new__(EstopAck)
+    for name, val in (("schema", schema), ("sender", sender), ("event_id", event_id), ("command", command),
+                      ("latched", latched), ("active", active)):
+        object.__setattr__(ack, name, val)
+    return ack
+
+
+def decode_estop(frame: Any, key: bytes | None = None) -> EstopCommand:
+    """Decode and validate one command frame; raises :class:`common.messages.DecodeError` (reason in REASONS)."""
+    arr = _unpack(frame, key)
+    if type(arr[0]) is not int or arr[0] != ESTOP_TAG:
+        raise DecodeError("wrong_type_tag", f"type tag {arr[0]!r:.40}, expected {ESTOP_TAG}")
+    return _command(arr)
+
+
+def decode_estop_ack(frame: Any, key: bytes | None = None) -> EstopAck:
+    """Decode and validate one acknowledgement frame (DecodeError otherwise)."""
+    arr = _unpack(frame, key)
+    if type(arr[0]) is not int or arr[0] != ESTOP_ACK_TAG:
+        raise DecodeError("wrong_type_tag", f"type tag {arr[0]!r:.40}, expected {ESTOP_ACK_TAG}")
+    return _ack(arr)
+
+
 def try_decode_estop(frame: Any, key: bytes | None = None) -> tuple[EstopCommand | None, str | None]:
     """``(cmd, None)`` or ``(None, reason)``; never raises an Exception."""
     try:
         return decode_estop(frame, key), None
+    except DecodeError as e:
+        return None, e.reason
+    except Exception:
+        return None, "malformed"
+
+
+def try_decode_any(frame: Any, key: bytes | None = None) -> tuple[EstopCommand | EstopAck | None, str | None]:
+    """A command or an acknowledgement: ``(msg, None)`` or ``(None, reason)``; never raises an Exception."""
+    try:
+        arr = _unpack(frame, key)
+        tag = arr[0]
+        if type(tag) is int and tag == ESTOP_TAG:
+            return _command(arr), None
+        if type(tag) is int and tag == ESTOP_ACK_TAG:
+            return _ack(arr), None
+        raise DecodeError("wrong_type_tag", f"type tag {tag!r:.40}, expected {ESTOP_TAG} or {ESTOP_ACK_TAG}")
     except DecodeError as e:
         return None, e.reason
     except Exception:
@@ -252,25 +388,39 @@ class EstopLatch:
 
 
 class Estop:
-    """The latch plus its channel (``publish(frame)``, ``drain() -> list[bytes]``), polled by the node loop.
+    """The latch plus its channels, polled by the node loop (see the module docstring).
 
-    ``republish_s``: while stopped, re-send the latched command this often; ``clear_repeat_s``: after a clear,
-    keep re-sending it this long; ``key``: HMAC key the frames must carry (None: unsigned)."""
+    ``channel``: the Zenoh channel (``publish(frame)``, ``drain() -> list[bytes]``) or None; ``local``: a
+    :class:`LocalChannel` (``recv() -> [(frame, address)]``, ``reply(address, frame)``, ``send_peers(frame)``)
+    or None; ``name``: this side's role, the sender of its acknowledgements (None: it sends none);
+    ``republish_s``: while stopped, re-send the latched command this often (Zenoh); ``clear_repeat_s``: after a
+    clear, keep re-sending it this long; ``key``: HMAC key the frames must carry (None: unsigned)."""
 
     def __init__(self, channel, key: bytes | None = None, republish_s: float = 0.05, clear_repeat_s: float = 2.0,
-                 clear_grace_s: float = 1.0) -> None:
+                 clear_grace_s: float = 1.0, local=None, name: str | None = None) -> None:
         _check_key(key)
-        for name, v in (("republish_s", republish_s), ("clear_repeat_s", clear_repeat_s)):
+        for n, v in (("republish_s", republish_s), ("clear_repeat_s", clear_repeat_s)):
             if not (v > 0.0 and math.isfinite(v)):
-                raise ValueError(f"Estop {name} must be a positive number of seconds, got {v!r}")
+                raise ValueError(f"Estop {n} must be a positive number of seconds, got {v!r}")
+        if name is not None and not (0 < len(name) <= MAX_SENDER_LEN and name.isascii() and name.isprintable()
+                                     and " " not in name):
+            raise ValueError(f"Estop name must be 1..{MAX_SENDER_LEN} visible ASCII characters, got {name!r}")
         self.channel = channel
+        self.local = local
+        self.name = name
         self.key = key
         self.latch = EstopLatch(clear_grace_s)
         self.republish_s = republish_s
         self.clear_repeat_s = clear_repeat_s
         self.rejects = dict.fromkeys(REASONS, 0)
         self.frames = 0
+        self.local_frames = 0
         self.forwarded = 0
+        self.acks_sent = 0
+        self.acks_received = 0
+        self.acks_forwarded = 0
+        self.warnings: list[str] = []
+        self._fwd_acks: dict[str, tuple] = {}
         self._last_pub_s = -math.inf
         self._applied_at_s = -math.inf
 
@@ -279,26 +429,77 @@ class Estop:
         return self.latch.active
 
     def poll(self, tick: int, now_s: float | None = None) -> bool:
-        """Apply the frames received since the last poll, forward and re-publish; True while stopped."""
-        frames = self.channel.drain()
+        """Apply the frames received since the last poll (local channel first), forward, acknowledge and
+        re-publish; True while stopped. Never raises for anything a frame or a channel does."""
+        local = self.local
+        if local is not None:
+            items = local.recv()
+            if items:
+                now_s = time.monotonic() if now_s is None else now_s
+                for f, addr in items:
+                    self.local_frames += 1
+                    self._frame(f, tick, now_s, addr)
+        frames = self.channel.drain() if self.channel is not None else ()
         if frames:
             now_s = time.monotonic() if now_s is None else now_s
             for f in frames:
-                self.frames += 1
-                cmd, reason = try_decode_estop(f, self.key)
-                if cmd is None:
-                    self.rejects[reason] = self.rejects.get(reason, 0) + 1
-                    continue
-                if self.latch.offer(cmd, bytes(f), tick, now_s):
-                    self._applied_at_s = now_s
-                    self._publish(self.latch.frame, now_s)     # forward to the neighbours
-                    self.forwarded += 1
-        if self.latch.frame is not None:
+                self._frame(f, tick, now_s, None)
+        if self.latch.frame is not None and self.channel is not None:
             now_s = time.monotonic() if now_s is None else now_s
             if now_s - self._last_pub_s >= self.republish_s and (
                     self.latch.active or now_s - self._applied_at_s < self.clear_repeat_s):
                 self._publish(self.latch.frame, now_s)
         return self.latch.active
+
+    def _frame(self, f, tick: int, now_s: float, addr) -> None:
+        """One frame from the local socket (``addr``: the sender's address, "" if unnamed) or Zenoh (None)."""
+        self.frames += 1
+        msg, reason = try_decode_any(f, self.key)
+        if msg is None:
+            self.rejects[reason] = self.rejects.get(reason, 0) + 1
+            return
+        if type(msg) is EstopAck:
+            self.acks_received += 1
+            if addr is None and msg.sender != self.name:
+                self._forward_ack(msg, f, now_s)
+            return
+        if self.latch.offer(msg, bytes(f), tick, now_s):
+            self._applied_at_s = now_s
+            self.forwarded += 1
+            if self.channel is not None:
+                self._publish(self.latch.frame, now_s)     # forward to the Zenoh neighbours
+            if self.local is not None:
+                self.local.send_peers(self.latch.frame)   # and to the other sides on this host
+        if self.name is None or (addr is not None and (not addr or self.local.is_side(addr))):
+            return      # no name, an unnamed local sender, or a peer side's forward: nobody to tell
+        try:
+            ack = encode_estop_ack(EstopAck(sender=self.name, event_id=msg.event_id, command=msg.command,
+                                            latched=self.latch.event_id, active=int(self.latch.active)), self.key)
+        except Exception:
+            return
+        self.acks_sent += 1
+        if addr is None:
+            try:
+                self.channel.publish(ack)
+            except Exception:
+                pass
+        else:
+            self.local.reply(addr, ack)
+
+    def _forward_ack(self, ack: EstopAck, frame, now_s: float) -> None:
+        """A peer's acknowledgement heard on Zenoh: pass it on once per distinct state (the tool may be
+        connected to this side only)."""
+        state = (ack.event_id, ack.latched, ack.active)
+        if self._fwd_acks.get(ack.sender) == state or self.channel is None:
+            return
+        if len(self._fwd_acks) >= 8:
+            self._fwd_acks.clear()
+        self._fwd_acks[ack.sender] = state
+        self.acks_forwarded += 1
+        try:
+            self.channel.publish(bytes(frame))
+        except Exception:
+            pass
 
     def _publish(self, frame: bytes, now_s: float) -> None:
         self._last_pub_s = now_s
@@ -309,9 +510,220 @@ class Estop:
 
     def summary(self) -> dict:
         out = self.latch.summary()
-        out.update({"frames_received": self.frames, "forwarded": self.forwarded,
-                    "rejected_by_reason": {k: v for k, v in self.rejects.items() if v}})
+        out.update({"frames_received": self.frames, "forwarded": self.forwarded, "acks_sent": self.acks_sent,
+                    "acks_received": self.acks_received, "acks_forwarded": self.acks_forwarded,
+                    "rejected_by_reason": {k: v for k, v in self.rejects.items() if v},
+                    "local": self.local.summary() if self.local is not None else None})
+        if self.local is not None:
+            out["local"]["frames"] = self.local_frames
         return out
+
+    def close(self) -> None:
+        """Remove the local socket and undeclare the Zenoh channel (the session stays open). Idempotent."""
+        for ch in (self.local, self.channel):
+            if ch is not None and hasattr(ch, "close"):
+                try:
+                    ch.close()
+                except Exception:
+                    pass
+
+
+# ---------------------------------------------------------------------------------------- the local channel
+def local_dir(directory: str | os.PathLike | None = None) -> str:
+    """The directory of the local stop sockets: ``directory``, else ``$TELEOP_ESTOP_DIR``, else
+    ``/tmp/teleop-estop-<euid>``. (teleop/estop.py has the same rule without importing this module.)"""
+    if directory:
+        return os.fspath(directory)
+    return os.environ.get(LOCAL_DIR_ENV) or f"/tmp/teleop-estop-{os.geteuid()}"
+
+
+def _side_name(session: str, role: str, pid: int) -> str:
+    return f"{session}.{role}.{pid}{LOCAL_SUFFIX}"
+
+
+def _parse_side_name(name: str, session: str) -> tuple[str, int] | None:
+    """``(role, pid)`` if ``name`` is a side socket of ``session``."""
+    if not (name.startswith(session + ".") and name.endswith(LOCAL_SUFFIX)):
+        return None
+    rest = name[len(session) + 1:-len(LOCAL_SUFFIX)].split(".")
+    if len(rest) != 2 or rest[0] not in SIDE_ROLES or not rest[1].isdigit():
+        return None
+    return rest[0], int(rest[1])
+
+
+def find_local_sides(session: str, directory: str | os.PathLike | None = None) -> list[tuple[str, int, str]]:
+    """``(role, pid, path)`` of every side socket of ``session`` in the directory (stale ones included)."""
+    d = local_dir(directory)
+    try:
+        names = os.listdir(d)
+    except OSError:
+        return []
+    out = []
+    for n in sorted(names):
+        rp = _parse_side_name(n, session)
+        if rp is not None:
+            out.append((rp[0], rp[1], os.path.join(d, n)))
+    return out
+
+
+def _prepare_dir(d: str, default: bool) -> None:
+    try:
+        os.makedirs(d, mode=0o700, exist_ok=True)
+    except OSError as e:
+        raise OSError(f"cannot create {d}: {e.strerror or e}") from None
+    st = os.lstat(d)
+    if not stat.S_ISDIR(st.st_mode):
+        raise OSError(f"{d} is not a directory")
+    if default and (st.st_uid != os.geteuid() or st.st_mode & 0o077):
+        raise OSError(f"{d} must belong to uid {os.geteuid()} with mode 0700 (it has uid {st.st_uid}, mode "
+                      f"{oct(st.st_mode & 0o777)[2:]}); remove it or set {LOCAL_DIR_ENV}")
+
+
+def _is_stale(path: str) -> bool:
+    """Nobody is bound to the socket file ``path`` (a side killed without removing it)."""
+    s = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+    try:
+        s.connect(path)
+        return False
+    except ConnectionRefusedError:
+        return True
+    except OSError:
+        return False
+    finally:
+        s.close()
+
+
+class LocalChannel:
+    """A side's host-local stop socket: a bound, non-blocking ``AF_UNIX`` datagram socket
+    ``<dir>/<session>.<role>.<pid>.sock`` (mode 0600), read and answered by the loop thread itself.
+
+    ``recv()`` returns the waiting datagrams with their senders' addresses (up to 16 per call; ~1 us when
+    none: a ``poll(0)`` on the socket); ``reply(addr, frame)`` and ``send_peers(frame)`` send without blocking
+    and count failures instead of raising. ``close()`` removes the socket file. Raises OSError (or
+    ConfigError for a bad session name) when the socket cannot be made."""
+
+    def __init__(self, session: str, role: str, directory: str | os.PathLike | None = None) -> None:
+        import select
+        estop_key(session)                   # validates the session name
+        if role not in SIDE_ROLES:
+            raise ValueError(f"role must be one of {', '.join(SIDE_ROLES)}, got {role!r}")
+        self.session, self.role = session, role
+        self.dir = local_dir(directory)
+        default = not directory and not os.environ.get(LOCAL_DIR_ENV)
+        self.path = os.path.join(self.dir, _side_name(session, role, os.getpid()))
+        if len(os.fsencode(self.path)) > _UNIX_PATH_MAX:
+            raise OSError(f"socket path {self.path!r} is longer than {_UNIX_PATH_MAX} bytes")
+        _prepare_dir(self.dir, default)
+        for r, _pid, p in find_local_sides(session, self.dir):      # a killed earlier side's file
+            if r == role and (p == self.path or _is_stale(p)):
+                try:
+                    os.unlink(p)
+                except OSError:
+                    pass
+        self._sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+        try:
+            old = os.umask(0o177)
+            try:
+                self._sock.bind(self.path)
+            finally:
+                os.umask(old)
+            self._sock.setblocking(False)
+        except OSError:
+            self._sock.close()
+            raise
+        self._poller = select.poll()
+        self._poller.register(self._sock.fileno(), select.POLLIN)
+        self._poll = self._poller.poll
+        self._recvfrom = self._sock.recvfrom
+        self._sendto = self._sock.sendto
+        self._peers: list[str] = []
+        self.received = 0
+        self.replies = 0
+        self.send_errors = 0
+        self.recv_errors = 0
+        self.peer_sends = 0
+        self._closed = False
+
+    def recv(self) -> list:
+        if not self._poll(0):
+            return ()
+        out = []
+        rf = self._recvfrom
+        try:
+            while len(out) < _MAX_LOCAL_PER_POLL:
+                f, addr = rf(MAX_ESTOP_FRAME_LEN + 1)
+                out.append((f, addr if isinstance(addr, str) else ""))
+        except (BlockingIOError, InterruptedError):
+            pass
+        except OSError:
+            self.recv_errors += 1     # none expected on a datagram socket: counted, never raised
+        self.received += len(out)
+        return out
+
+    def is_side(self, addr: str) -> bool:
+        """True when ``addr`` is a side socket of this session: its forward needs no acknowledgement."""
+        return _parse_side_name(os.path.basename(addr), self.session) is not None
+
+    def reply(self, addr: str, frame: bytes) -> bool:
+        try:
+            self._sendto(frame, socket.MSG_DONTWAIT, addr)
+            self.replies += 1
+            return True
+        except OSError:
+            self.send_errors += 1
+            return False
+
+    def send_peers(self, frame: bytes) -> int:
+        """Send ``frame`` to every other side socket of the session in the directory; the number reached."""
+        n = 0
+        for _role, _pid, p in find_local_sides(self.session, self.dir):
+            if p == self.path:
+                continue
+            try:
+                self._sendto(frame, socket.MSG_DONTWAIT, p)
+                n += 1
+            except OSError:
+                self.send_errors += 1
+        self.peer_sends += n
+        return n
+
+    def summary(self) -> dict:
+        return {"path": self.path, "received": self.received, "replies": self.replies,
+                "peer_sends": self.peer_sends, "send_errors": self.send_errors, "recv_errors": self.recv_errors}
+
+    def close(self) -> None:
+        if self._closed:
+            return
+        self._closed = True
+        try:
+            self._sock.close()
+        finally:
+            try:
+                os.unlink(self.path)
+            except OSError:
+                pass
+
+
+def open_side_estop(session: str, role: str, zenoh_session, key: bytes | None = None,
+                    directory: str | os.PathLike | None = None) -> Estop:
+    """A side process's :class:`Estop`: the Zenoh channel on ``teleop/<session>/estop`` of its own session
+    (``zenoh_session``; None: none) and its local socket (see :class:`LocalChannel`), acknowledging as
+    ``role``. A local socket that cannot be made is a warning (``estop.warnings``), not an error: the side
+    then hears stops over Zenoh only. Call ``estop.close()`` when the side ends (removes the socket file)."""
+    import atexit
+    channel = ZenohKeyChannel(zenoh_session, estop_key(session)) if zenoh_session is not None else None
+    warnings = []
+    try:
+        local = LocalChannel(session, role, directory)
+    except (OSError, ValueError) as e:
+        local = None
+        warnings.append(f"no host-local emergency-stop socket ({e}): stops reach this side over Zenoh only, "
+                        f"which a loaded machine can delay by seconds")
+    est = Estop(channel, key=key, local=local, name=role)
+    est.warnings = warnings
+    if local is not None:
+        atexit.register(local.close)
+    return est
 
 
 class ZenohKeyChannel:
@@ -375,8 +787,6 @@ class EstopSender:
 
     def __init__(self, session: str = "default", connect=("tcp/127.0.0.1:7447",), zenoh_config: str = "",
                  key: bytes | None = None, sender: str | None = None, extra_config: dict | None = None) -> None:
-        import os
-
         import zenoh
 
         from link.transport import ZenohEndpointConfig, build_zenoh_config
@@ -390,9 +800,13 @@ class EstopSender:
         self.channel = ZenohKeyChannel(self._session, self.key_expr, block=True)
 
     def send(self, command: int, repeat_s: float = 2.0, rate_hz: float = 50.0, wait_s: float = 3.0,
-             stop_event=None) -> dict:
-        """Issue one command and re-send it at ``rate_hz`` for ``repeat_s``; wait up to ``wait_s`` for a side
-        to forward it back (the acknowledgement: a side applied it). Returns what happened."""
+             stop_event=None, event_id: int | None = None, issued_s: float | None = None, on_ack=None,
+             expect=SIDE_ROLES) -> dict:
+        """Issue one command and re-send it at ``rate_hz`` for ``repeat_s``; wait up to ``wait_s`` for the
+        sides' acknowledgements (a side's ack frame; from sides without them, its forward of the command
+        back). ``event_id``/``issued_s``: the command's (default: now); ``on_ack(role, entry)`` is called for
+        each side's first acknowledgement. Returns what happened: ``acknowledged`` (some side applied it),
+        ``both`` (every role of ``expect`` applied it), ``sides`` ({role: {ack_ms, applied, active, latched}})."""
         if command not in _COMMANDS:
             raise ValueError(f"command must be STOP or CLEAR, got {command!r}")
         # a fresh session needs its connection and the sides' subscriptions first (Zenoh drops a put that
@@ -403,17 +817,19 @@ class EstopSender:
                 break
             time.sleep(0.002)
         matched_ms = (time.monotonic() - t0) * 1e3 if self.channel.matched() else None
-        event_id = new_event_id()
-        issued = time.monotonic()
+        event_id = new_event_id() if event_id is None else event_id
+        issued = time.monotonic() if issued_s is None else issued_s
         period = 1.0 / rate_hz
         n = 0
-        ack_ms = None
-        end = issued + max(repeat_s, 0.0)
-        give_up = issued + max(wait_s, repeat_s)
-        next_send = issued
+        echo_ms = None
+        sides: dict[str, dict] = {}
+        start = time.monotonic()
+        end = start + max(repeat_s, 0.0)
+        give_up = start + max(wait_s, repeat_s)
+        next_send = start
         while True:
             now = time.monotonic()
-            if (now < end and now >= next_send) or n == 0:
+            if (now < end and now >= next_send) or n == 0 or (now >= next_send and not self._all(sides, expect)):
                 next_send += period
                 cmd = EstopCommand(sender=self.sender, event_id=event_id, command=command, issued_s=issued,
                                    repeat=min(n, _U31))
@@ -423,15 +839,31 @@ class EstopSender:
                 except Exception:
                     pass
             for f in self.channel.drain():
-                c, _ = try_decode_estop(f, self.key)
-                if c is not None and c.event_id == event_id and ack_ms is None:
-                    ack_ms = (time.monotonic() - issued) * 1e3
-            if (now >= end and ack_ms is not None) or now >= give_up or (stop_event is not None and
-                                                                           stop_event.is_set()):
+                m, _ = try_decode_any(f, self.key)
+                if m is None or m.event_id != event_id:
+                    continue
+                if type(m) is EstopAck:
+                    e = sides.get(m.sender)
+                    if e is None or (m.applied and not e["applied"]):
+                        e = sides[m.sender] = {"ack_ms": (time.monotonic() - issued) * 1e3, "applied": m.applied,
+                                               "active": bool(m.active), "latched": m.latched, "via": "zenoh"}
+                        if on_ack is not None:
+                            on_ack(m.sender, e)
+                elif echo_ms is None:
+                    echo_ms = (time.monotonic() - issued) * 1e3
+            if (now >= end and self._all(sides, expect)) or now >= give_up or (stop_event is not None and
+                                                                               stop_event.is_set()):
                 break
-            time.sleep(min(period, 0.001))      # poll the acknowledgement every ms, send at rate_hz
-        return {"command": _COMMANDS[command], "event_id": event_id, "sent": n, "acknowledged": ack_ms is not None,
-                "ack_ms": ack_ms, "connect_ms": matched_ms}
+            time.sleep(min(period, 0.001))      # poll the acknowledgements every ms, send at rate_hz
+        applied = [e["ack_ms"] for e in sides.values() if e["applied"]]
+        ack_ms = min(applied) if applied else echo_ms
+        return {"command": _COMMANDS[command], "event_id": event_id, "issued_s": issued, "sent": n,
+                "acknowledged": ack_ms is not None, "ack_ms": ack_ms, "connect_ms": matched_ms,
+                "both": self._all(sides, expect), "sides": sides, "echo_ms": echo_ms}
+
+    @staticmethod
+    def _all(sides: dict, expect) -> bool:
+        return all(r in sides and sides[r]["applied"] for r in expect)
 
     def close(self) -> None:
         self.channel.close()

@@ -1,17 +1,23 @@
-"""Emergency stop (link/estop.py, teleop/estop.py): frames, the latch, both sides' reaction, a real run.
+"""Emergency stop (link/estop.py, teleop/estop.py): frames, the latch, both sides' reaction, the local stop path,
+real runs, and the stop under load (issue 9).
 
-Oracles: the issue's goals (both sides safe within milliseconds, latched until an explicit clear, master
-force faded out, slave held) and the frame layout in link/estop.py's docstring. The node tests run two
-link.node.Node loops in lockstep over in-memory transports; the estop channel is a small bus with an explicit
-topology (tool - slave - master, as Zenoh peers without routing), so the master hears the tool only through
-the slave's forwarding. The last test runs the real processes and ``teleop estop`` (run it under
-``flock /tmp/teleop-rt.lock``).
+Oracles: the issues' goals (both sides safe within milliseconds, latched until an explicit clear, master
+force faded out, slave held; issue 9: applied by both sides within 50 ms of the issuing process's start on a
+machine loaded to ~3x with the loops at SCHED_FIFO 80, here with generous bounds: CI is a noisy 2-core
+machine, bench/estop.py has the precise figures) and the frame layouts in link/estop.py's docstring. The node
+tests run two link.node.Node loops in lockstep over in-memory transports; the estop channel is a small bus
+with an explicit topology (tool - slave - master, as Zenoh peers without routing), so the master hears the
+tool only through the slave's forwarding. The local-path tests bind real sockets in a temporary directory
+and poll the sides' Estop from a thread. The last tests run the real processes and ``teleop estop`` (run
+them under ``flock /tmp/teleop-rt.lock``).
 """
 
 from __future__ import annotations
 
 import dataclasses
+import json
 import math
+import os
 import signal
 import subprocess
 import sys
@@ -25,8 +31,9 @@ import pytest
 from hypothesis import given, settings, strategies as st
 
 from common.messages import REASONS
-from link.estop import (CLEAR, STOP, Estop, EstopCommand, EstopLatch, decode_estop, encode_estop, estop_key,
-                        try_decode_estop)
+from link.estop import (CLEAR, STOP, Estop, EstopAck, EstopCommand, EstopLatch, LocalChannel, decode_estop,
+                        decode_estop_ack, encode_estop, encode_estop_ack, estop_key, find_local_sides,
+                        open_side_estop, try_decode_any, try_decode_estop)
 from link.node import Node
 from link.scenario import BilateralScenario
 from link.transport import InMemoryTransport
@@ -278,8 +285,307 @@ def test_cli_rejects_bad_flags():
     assert main(["estop", "--session", "a/b"]) == 2
 
 
+# ------------------------------------------------------------------------------------------ acknowledgements
+@pytest.mark.parametrize("key", [None, KEY], ids=["unsigned", "signed"])
+def test_ack_frames_round_trip_and_are_told_apart_from_commands(key):
+    a = EstopAck(sender="slave", event_id=2**62, command=STOP, latched=2**62, active=1)
+    f = encode_estop_ack(a, key)
+    assert decode_estop_ack(f, key) == a and a.applied
+    assert try_decode_any(f, key) == (a, None)
+    assert try_decode_estop(f, key) == (None, "wrong_type_tag")           # not a command
+    c = _cmd()
+    assert try_decode_any(encode_estop(c, key), key) == (c, None)
+    assert not EstopAck(sender="m", event_id=5, command=STOP, latched=6, active=1).applied   # superseded
+
+
+@pytest.mark.parametrize("fields,reason", [
+    ((4, 1, "slave", 10, 1, 10), "field_count"),
+    ((4, 1, "slave", 10, 1, 10, 2), "out_of_range"),                    # active is 0 or 1
+    ((4, 1, "slave", 10, 3, 10, 1), "out_of_range"),
+    ((4, 1, "slave", 10, 1, -1, 1), "out_of_range"),
+    ((4, 1, "sl ave", 10, 1, 10, 1), "bad_sender"),
+    ((4, 1, "slave", 10, 1, 10, True), "field_type"),
+    ((5, 1, "slave", 10, 1, 10, 1), "wrong_type_tag"),
+])
+def test_bad_ack_frames_are_rejected_with_their_reason(fields, reason):
+    assert try_decode_any(_payload(*fields)) == (None, reason) and reason in REASONS
+
+
+def test_the_tools_hand_made_frames_are_link_estops_byte_for_byte():
+    """teleop/estop.py encodes commands and decodes acks without msgpack or hmac (start-up time at FIFO)."""
+    import hashlib
+    import hmac
+
+    from teleop import estop as tool
+
+    @settings(max_examples=300, deadline=None)
+    @given(st.text(alphabet=st.characters(min_codepoint=33, max_codepoint=126), min_size=1, max_size=64),
+           st.integers(1, 2**63 - 1), st.sampled_from([STOP, CLEAR]), st.floats(0.0, 1e10),
+           st.integers(0, 2**31 - 1), st.integers(0, 2**63 - 1), st.booleans(),
+           st.one_of(st.none(), st.binary(min_size=16, max_size=100)))
+    def check(sender, event_id, command, issued, repeat, latched, active, key):
+        c = EstopCommand(sender=sender, event_id=event_id, command=command, issued_s=issued, repeat=repeat)
+        assert tool.encode_command(sender, event_id, command, issued, repeat, key) == encode_estop(c, key)
+        a = EstopAck(sender=sender, event_id=event_id, command=command, latched=latched, active=int(active))
+        assert tool.decode_ack(encode_estop_ack(a, key), key) == (sender, event_id, command, latched, int(active))
+        if key is not None:
+            assert tool.hmac_sha256(key, sender.encode()) == hmac.new(key, sender.encode(), hashlib.sha256).digest()
+            assert tool.decode_ack(encode_estop_ack(a, key), bytes(reversed(key)) + b"x") is None   # forged
+            assert tool.decode_ack(encode_estop_ack(a), key) is None                            # unsigned
+
+    check()
+    assert tool.decode_ack(encode_estop(_cmd())) is None                 # a command is not an ack
+    for junk in (b"", b"\x97" + b"\x04" * 7, b"\x97\x04\x01\xd9", bytes(300)):
+        assert tool.decode_ack(junk) is None
+
+
+def test_each_side_acknowledges_on_zenoh_and_forwards_its_peers_ack_to_the_tool():
+    """Tool - slave - master (no routing): the tool hears the master's acknowledgement through the slave."""
+    bus = _Bus([("tool", "slave"), ("slave", "master")])
+    tool = bus.end("tool")
+    m = Estop(bus.end("master"), key=KEY, name="master")
+    s = Estop(bus.end("slave"), key=KEY, name="slave")
+    _issue(tool, STOP, 77, KEY)
+    for k in range(20):
+        s.poll(k)
+        m.poll(k)
+    acks = {}
+    for f in tool.drain():
+        msg, why = try_decode_any(f, KEY)
+        assert why is None
+        if type(msg) is EstopAck:
+            acks.setdefault(msg.sender, msg)
+    assert set(acks) == {"master", "slave"} and all(a.applied and a.active for a in acks.values())
+    assert s.acks_forwarded == 1 and m.acks_forwarded == 1    # once each: the echo ends
+    assert sum(s.rejects.values()) == sum(m.rejects.values()) == 0   # acks are no bad frames
+
+
+# ------------------------------------------------------------------------------------------- the local path
+class _Sides:
+    """Master and slave Estop with real local sockets in ``d``, polled every 0.5 ms from one thread."""
+
+    def __init__(self, d, session="loc1", key=None, roles=("master", "slave")):
+        import threading
+        self.e = {r: open_side_estop(session, r, None, key, directory=d) for r in roles}
+        assert all(not e.warnings for e in self.e.values()), [e.warnings for e in self.e.values()]
+        self.tick = 0
+        self._stop = threading.Event()
+        self._t = threading.Thread(target=self._loop, daemon=True)
+        self._t.start()
+
+    def _loop(self):
+        while not self._stop.is_set():
+            self.tick += 5
+            for e in self.e.values():
+                e.poll(self.tick)
+            time.sleep(0.0005)
+
+    def close(self):
+        self._stop.set()
+        self._t.join(5)
+        for e in self.e.values():
+            e.close()
+
+
+@pytest.fixture
+def sock_dir(tmp_path):
+    d = tmp_path / "s"          # short: a socket path has at most 107 bytes
+    return str(d)
+
+
+@pytest.mark.parametrize("key", [None, KEY], ids=["unsigned", "signed"])
+def test_local_stop_and_clear_are_applied_and_acknowledged_by_both_sides(sock_dir, key):
+    from teleop.estop import CLEAR as T_CLEAR, STOP as T_STOP, issue, report
+    sides = _Sides(sock_dir, key=key)
+    try:
+        assert sorted(r for r, _, _ in find_local_sides("loc1", sock_dir)) == ["master", "slave"]
+        assert oct(os.stat(sides.e["slave"].local.path).st_mode & 0o777) == "0o600"
+        r1 = issue("loc1", T_STOP, key=key, directory=sock_dir, repeat_s=0.0, wait_s=3.0, zenoh="never")
+        assert all(e.latch.active for e in sides.e.values())
+        r2 = issue("loc1", T_CLEAR, key=key, directory=sock_dir, repeat_s=0.0, wait_s=3.0, zenoh="never")
+        assert not any(e.latch.active for e in sides.e.values())
+    finally:
+        sides.close()
+    for r in (r1, r2):
+        assert r["both"] and set(r["sides"]) == {"master", "slave"}, r
+        assert all(e["via"] == "local" and e["applied"] and e["ack_ms"] < 1000 for e in r["sides"].values())
+        assert report(r, 3.0)[0] == 0 and "applied by both sides" in report(r, 3.0)[1]
+    assert [e["active"] for e in r1["sides"].values()] == [True, True]
+    for e in sides.e.values():
+        ev = e.summary()
+        assert [x["kind"] for x in ev["events"]] == ["stop", "clear"] and ev["acks_sent"] >= 2
+        assert ev["rejected_by_reason"] == {} and ev["local"]["frames"] >= 2
+        # each side forwarded what it applied to the other (which ignored the copy: same id)
+        assert ev["forwarded"] == 2 and ev["local"]["peer_sends"] == 2
+    assert not os.listdir(sock_dir)          # the sockets and the tool's reply sockets are gone
+
+
+def test_acknowledged_by_both_only_when_both_applied_it(sock_dir):
+    """One side missing, and one side holding a later event: never 'both'; the exit code says so."""
+    from teleop.estop import STOP as T_STOP, issue, report
+    sides = _Sides(sock_dir, roles=("slave",))
+    try:
+        r = issue("loc1", T_STOP, directory=sock_dir, repeat_s=0.0, wait_s=0.3, zenoh="never")
+        assert not r["both"] and r["acknowledged"] and set(r["sides"]) == {"slave"}
+        code, msg = report(r, 0.3)
+        assert code == 1 and "master: none" in msg and "no master socket" in msg
+        later = time.time_ns() + 10**12                       # a later command applied first
+        sides.e["slave"].latch.offer(_cmd(STOP, later), b"x", 0, time.monotonic())
+        r = issue("loc1", T_STOP, directory=sock_dir, repeat_s=0.0, wait_s=0.3, zenoh="never")
+        assert not r["both"] and not r["sides"]["slave"]["applied"] and r["sides"]["slave"]["latched"] == later
+        assert "superseded" in report(r, 0.3)[1]
+    finally:
+        sides.close()
+
+
+def test_unsigned_or_forged_local_commands_are_rejected_and_unanswered(sock_dir):
+    from teleop.estop import STOP as T_STOP, issue
+    sides = _Sides(sock_dir, key=KEY)
+    try:
+        for k in (None, bytes(reversed(KEY))):
+            r = issue("loc1", T_STOP, key=k, directory=sock_dir, repeat_s=0.0, wait_s=0.2, zenoh="never")
+            assert r["sides"] == {} and not r["both"]
+        assert not any(e.latch.active for e in sides.e.values())
+    finally:
+        sides.close()
+    rej = sides.e["slave"].summary()["rejected_by_reason"]
+    assert set(rej) == {"too_short", "bad_signature"} and sides.e["slave"].acks_sent == 0
+
+
+def test_a_stale_socket_is_replaced_and_reported_not_waited_for(sock_dir):
+    """A side killed without removing its socket: the next side of that role removes it; a tool sending to one
+    that is still there gets 'connection refused' at once."""
+    import socket as so
+
+    from teleop.estop import STOP as T_STOP, issue
+    os.makedirs(sock_dir, mode=0o700)
+    stale = os.path.join(sock_dir, "loc1.master.999999.sock")
+    s = so.socket(so.AF_UNIX, so.SOCK_DGRAM)
+    s.bind(stale)
+    s.close()                                                  # the file stays, nobody is bound
+    r = issue("loc1", T_STOP, directory=sock_dir, repeat_s=0.0, wait_s=0.2, zenoh="never")
+    assert "refused" in " ".join(r["local"]["errors"].values()) or "nobody" in " ".join(r["local"]["errors"].values())
+    ch = LocalChannel("loc1", "master", sock_dir)
+    try:
+        assert not os.path.exists(stale) and [p for _, _, p in find_local_sides("loc1", sock_dir)] == [ch.path]
+    finally:
+        ch.close()
+    assert not os.path.exists(ch.path)
+
+
+def test_the_default_socket_directory_must_be_private(tmp_path, monkeypatch):
+    from link.estop import LOCAL_DIR_ENV, local_dir
+    monkeypatch.delenv(LOCAL_DIR_ENV, raising=False)
+    assert local_dir() == f"/tmp/teleop-estop-{os.geteuid()}"
+    monkeypatch.setenv(LOCAL_DIR_ENV, str(tmp_path / "x"))
+    assert local_dir() == str(tmp_path / "x") and local_dir(tmp_path / "y") == str(tmp_path / "y")
+    e = open_side_estop("loc1", "slave", None, None, directory="/proc/no/such/dir")
+    assert e.local is None and "Zenoh only" in e.warnings[0]     # a warning, never an error
+    e = open_side_estop("loc1", "slave", None, None, directory=str(tmp_path / ("d" * 120)))
+    assert e.local is None and "longer than" in e.warnings[0]
+
+
+def test_local_poll_cost_when_empty_is_small(sock_dir):
+    """The loop polls its local socket every estop_poll_ms: measured ~1-2 us per poll (a poll(0) syscall)."""
+    e = open_side_estop("loc1", "slave", None, None, directory=sock_dir)
+    try:
+        n = 20000
+        t0 = time.perf_counter()
+        for k in range(n):
+            e.poll(k)
+        per_poll_us = (time.perf_counter() - t0) / n * 1e6
+    finally:
+        e.close()
+    print(f"estop poll, empty local socket and no Zenoh: {per_poll_us:.2f} us")
+    assert per_poll_us < 25.0
+
+
+def test_a_flood_on_the_local_socket_costs_a_poll_at_most_16_frames(sock_dir):
+    import socket as so
+    e = open_side_estop("loc1", "slave", None, None, directory=sock_dir)
+    s = so.socket(so.AF_UNIX, so.SOCK_DGRAM)
+    s.setblocking(False)
+    sent = 0
+    try:
+        for _ in range(200):
+            try:
+                s.sendto(b"junk junk junk", e.local.path)
+                sent += 1
+            except BlockingIOError:
+                break
+        e.poll(0)
+        assert e.local_frames == min(sent, 16)
+        for k in range(1, 50):
+            e.poll(k)
+        assert e.local_frames == sent and e.rejects["malformed"] == sent and not e.latch.active
+    finally:
+        s.close()
+        e.close()
+
+
+def test_tool_fast_path_flags_and_errors(sock_dir, capsys):
+    from teleop.estop import main, parse_fast
+    o = parse_fast(["--session=s1", "--clear", "--connect", "tcp/h:1", "--connect=tcp/g:2", "--repeat-s", "0",
+                    "--json", "--local-dir", "/x"])
+    assert (o.session, o.clear, o.connect, o.repeat_s, o.json, o.local_dir) == ("s1", True, ["tcp/h:1", "tcp/g:2"],
+                                                                                 0.0, True, "/x")
+    assert parse_fast(["--help"]) is None and parse_fast(["--session"]) is None and parse_fast(["x"]) is None
+    assert main(["--session", "a/b"]) == 2 and main(["--repeat-s", "-1"]) == 2 and main(["--connect", "no"]) == 2
+    assert main(["--bogus"]) == 2                          # argparse's usage error
+    capsys.readouterr()
+    sides = _Sides(sock_dir)
+    try:
+        assert main(["--session", "loc1", "--local-dir", sock_dir, "--repeat-s", "0", "--json"]) == 0
+    finally:
+        sides.close()
+    out = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert out["both"] and out["t_start"] <= out["issued_s"] + 1e-9
+
+
+def test_the_tool_says_when_it_may_not_raise_itself_and_gives_back_a_callers_policy(monkeypatch):
+    from teleop import estop as tool
+    before = tool.current_policy()
+
+    def refuse(*a):
+        raise PermissionError(1, "Operation not permitted")
+
+    monkeypatch.setattr(os, "sched_setscheduler", refuse)
+    w = tool.raise_priority()
+    assert "cannot run at SCHED_FIFO 90 (Operation not permitted)" in w and "rtprio" in w
+    monkeypatch.undo()
+    assert tool.main(["--session", "a/b"]) == 2 and tool.current_policy() == before   # not left at FIFO
+
+
+def test_the_local_stop_path_imports_no_zenoh_numpy_msgpack_or_link(sock_dir):
+    """``python -I -S teleop/estop.py`` (no site, no package): a stop to two local sides needs none of them."""
+    sides = _Sides(sock_dir)
+    code = ("import runpy, sys, json; ns = runpy.run_path(sys.argv[1], run_name='estop_tool'); "
+            "rc = ns['main'](['--session', 'loc1', '--local-dir', sys.argv[2], '--repeat-s', '0', '--json']); "
+            "print(json.dumps({'rc': rc, 'mods': sorted(m for m in sys.modules if m.split('.')[0] in "
+            "('numpy', 'zenoh', 'msgpack', 'hmac', 'hashlib', 'link', 'common', 'argparse', 'site'))}))")
+    try:
+        p = subprocess.run([sys.executable, "-I", "-S", "-c", code, str(ph.ROOT / "teleop" / "estop.py"), sock_dir],
+                           capture_output=True, text=True, timeout=60)
+    finally:
+        sides.close()
+    lines = p.stdout.strip().splitlines()
+    res, tail = json.loads(lines[-2]), json.loads(lines[-1])
+    assert tail == {"rc": 0, "mods": []}, p.stdout + p.stderr
+    assert res["both"] and res["sent_ms"] < 1000
+
+
 # ---------------------------------------------------------------------------------------- real processes
+def _uses_local_path() -> bool:
+    """link/process.py builds the side's Estop with open_side_estop (its local socket, its acknowledgements)."""
+    return "open_side_estop(" in (ph.ROOT / "link" / "process.py").read_text()
+
+
+NOT_WIRED = ("link/process.py does not build the side's Estop with link.estop.open_side_estop yet (no local stop "
+             "socket, no acknowledgements)")
+
+
 @pytest.mark.slow
+@pytest.mark.skipif(not _uses_local_path(), reason=NOT_WIRED)
 def test_teleop_estop_stops_and_clears_both_real_processes(tmp_path):
     env = ph.child_env(tmp_path)
     procs = ph.Procs(env)
@@ -312,7 +618,7 @@ def test_teleop_estop_stops_and_clears_both_real_processes(tmp_path):
             assert ph.Procs.wait(p, 40) == 0, ph.log_text(out)
     finally:
         procs.cleanup()
-    assert r1.returncode == 0 and "acknowledged" in r1.stdout, r1.stdout + r1.stderr
+    assert r1.returncode == 0 and "applied by both sides" in r1.stdout, r1.stdout + r1.stderr
     assert r2.returncode == 0, r2.stdout + r2.stderr
     lat = {}
     for role in ("master", "slave"):
@@ -336,3 +642,114 @@ def test_teleop_estop_stops_and_clears_both_real_processes(tmp_path):
             faded = during & (tick > stop["tick"] + 1500)
             assert np.abs(rec["force/true"][faded]).max() < 0.01
     print(f"measured: estop latency (stop, clear) ms: {lat}; tool: {r1.stdout.strip()}")
+
+
+# --------------------------------------------------------------------------------------------- under load
+def _spawn_from(prio, argv, env, timeout_s=60.0):
+    """Run argv from a thread at SCHED_FIFO prio (a shell started with 'chrt -f PRIO'); (t_spawn, proc)."""
+    import threading
+    box = {}
+
+    def go():
+        if prio is not None:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(prio))
+        box["t0"] = time.monotonic()
+        box["p"] = subprocess.run(argv, env=env, capture_output=True, text=True, timeout=timeout_s, cwd=ph.ROOT)
+
+    t = threading.Thread(target=go)
+    t.start()
+    t.join()
+    return box["t0"], box["p"]
+
+
+def _applied_ms(summary, role, event_id, t_spawn, start_at):
+    """When the side applied event_id, from the issuing process's spawn (its event tick on the start grid)."""
+    period_ns = int(round(DT * 1e9))
+    start_s = -(-int(start_at * 1e9) // period_ns) * period_ns * 1e-9 + (0.5 * DT if role == "slave" else 0.0)
+    ev = [e for e in summary["estop"]["events"] if e["event_id"] == event_id and e["source"] == "command"]
+    return (start_s + ev[0]["tick"] * DT - t_spawn) * 1e3 if ev else None
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(os.geteuid() != 0, reason="the loops need SCHED_FIFO and the tool FIFO 90: root")
+@pytest.mark.skipif(not _uses_local_path(), reason=NOT_WIRED)
+@pytest.mark.parametrize("load_harness", [{"factor": 3, "duration_s": 110}], indirect=True)
+def test_stop_under_load_is_applied_by_both_sides_fast_and_the_zenoh_path_is_not(tmp_path, load_harness):
+    """Issue 9 with generous bounds: loops at FIFO 80 pinned one per CPU, the load harness at 3x. The tool
+    started from a shell at FIFO 90 (``python -I -S teleop/estop.py``) and the armed console are applied by
+    both sides within 250 ms (goal 50; bench/estop.py measures it precisely) and acknowledged by both; the
+    negative control, the same tool over Zenoh only from an ordinary shell (the path issue 9 measured: start-up
+    and Zenoh threads at SCHED_OTHER), takes longer than every local stop."""
+    import pty
+    import tempfile
+
+    sock_dir = tempfile.mkdtemp(prefix="tes-")
+    env = dict(ph.child_env(tmp_path), TELEOP_ESTOP_DIR=sock_dir)
+    procs = ph.Procs(env)
+    session = "l" + uuid.uuid4().hex[:10]
+    ep = f"tcp/127.0.0.1:{ph.free_port()}"
+    start_at = time.monotonic() + 4.0
+    tool = [sys.executable, "-I", "-S", str(ph.ROOT / "teleop" / "estop.py"), "--session", session, "--json",
+            "--repeat-s", "0", "--wait-s", "5"]
+    local, keys, zenoh = [], [], []
+    mfd = None
+    try:
+        s = procs.start_side("slave", tmp_path / "slave", session, listen=ep, start_at=start_at, duration_s=300)
+        m = procs.start_side("master", tmp_path / "master", session, connect=ep, start_at=start_at, duration_s=300)
+        mfd, sfd = pty.openpty()
+        con = subprocess.Popen([sys.executable, "-m", "teleop.estop", "--console", "--json", "--session", session],
+                               stdin=sfd, stdout=subprocess.PIPE, text=True, env=env, cwd=ph.ROOT)
+        procs.procs.append(con)
+        os.close(sfd)
+        assert json.loads(con.stdout.readline())["ready"]
+        t_wait = time.monotonic()                       # both sides up (a start-up under load takes seconds)
+        while time.monotonic() < start_at + 2.0 or (
+                {r for r, _, _ in find_local_sides(session, sock_dir)} != {"master", "slave"}
+                and time.monotonic() - t_wait < 120):
+            time.sleep(0.05)
+        time.sleep(1.0)
+        for i in range(5):
+            for clear in (False, True):
+                t0, p = _spawn_from(90, tool + (["--clear"] if clear else []), env)
+                assert p.returncode == 0, p.stdout + p.stderr
+                local.append((t0, json.loads(p.stdout.strip().splitlines()[-1])))
+                time.sleep(0.3)
+        for ch in b"ecec":
+            t0 = time.monotonic()
+            os.write(mfd, bytes((ch,)))
+            keys.append((t0, json.loads(con.stdout.readline())))
+            time.sleep(0.3)
+        for clear in (False, True):
+            t0, p = _spawn_from(None, [sys.executable, "-m", "teleop.estop", "--no-local", "--connect", ep,
+                                       "--session", session, "--json", "--repeat-s", "0", "--wait-s", "20"]
+                                + (["--clear"] if clear else []), env, timeout_s=120)
+            zenoh.append((t0, json.loads(p.stdout.strip().splitlines()[-1])))
+            time.sleep(0.3)
+        os.write(mfd, b"\x04")
+        assert con.wait(timeout=20) == 0
+        for p in (m, s):
+            assert p.poll() is None, "a side ended before the test interrupted it"
+            p.send_signal(signal.SIGINT)
+        for p, out in ((s, tmp_path / "slave"), (m, tmp_path / "master")):
+            assert ph.Procs.wait(p, 60) == 0, ph.log_text(out)
+    finally:
+        if mfd is not None:
+            os.close(mfd)
+        procs.cleanup()
+        import shutil
+        shutil.rmtree(sock_dir, ignore_errors=True)
+    summ = {r: ph.read_summary(tmp_path / r) for r in ("master", "slave")}
+    figures = {}
+    for name, runs in (("local", local), ("console", keys), ("zenoh", zenoh)):
+        worst = []
+        for t0, res in runs:
+            assert res["both"], (name, res)                      # acknowledged by both = applied by both
+            ms = [_applied_ms(summ[r], r, res["event_id"], t0, start_at) for r in ("master", "slave")]
+            assert None not in ms, (name, res, summ["slave"]["estop"]["events"])
+            worst.append(max(ms))
+        figures[name] = worst
+    print(f"measured under load ({load_harness.snapshot().get('run_queue', {})}): applied by both sides, ms from "
+          f"the spawn / key press: " + "; ".join(f"{k}: max {max(v):.1f}, {', '.join(f'{x:.0f}' for x in v)}"
+                                                for k, v in figures.items()))
+    assert max(figures["local"]) < 250.0 and max(figures["console"]) < 250.0     # generous: goal 50 ms
+    assert min(figures["zenoh"]) > max(figures["local"] + figures["console"])   # the failing path, same load

@@ -83,7 +83,8 @@ def test_estop_keys_are_off_when_stdin_is_not_a_terminal():
 
 
 def test_estop_keys_on_a_terminal_send_stop_and_clear():
-    """On a pseudo-terminal, single key presses 'e' and 'c' issue a stop and a clear; other keys nothing."""
+    """On a pseudo-terminal, single key presses 'e' and 'c' issue a stop and a clear; other keys nothing
+    (read by the demo's wait loop: poll)."""
     import pty
     import time as _time
 
@@ -107,3 +108,99 @@ def test_estop_keys_on_a_terminal_send_stop_and_clear():
         os.close(master_fd)
     assert sent == ["stop", "clear"]
     assert [r["acknowledged"] for r in kc.results] == [True, True]
+
+
+def _wait_for(cond, timeout_s=10.0):
+    import time as _time
+    t0 = _time.monotonic()
+    while not cond() and _time.monotonic() - t0 < timeout_s:
+        _time.sleep(0.005)
+    return cond()
+
+
+def test_estop_keys_are_read_and_sent_above_the_loops():
+    """The reader thread runs at SCHED_FIFO 90 (teleop.estop.PRIORITY, above the side loops' 80) and each
+    command's thread inherits it, so nothing on the key's path waits for CPU the loops leave over; the demo's
+    wait loop (poll) then only sleeps."""
+    import pty
+
+    from teleop.estop import PRIORITY
+    from teleop.keys import KeyControl
+    seen = []
+
+    def send(what):
+        seen.append((what, os.sched_getscheduler(0), os.sched_getparam(0).sched_priority))
+        return {"both": True, "sides": {"master": {"applied": True, "ack_ms": 0.5},
+                                        "slave": {"applied": True, "ack_ms": 0.4}}}
+
+    master_fd, slave_fd = pty.openpty()
+    try:
+        with os.fdopen(slave_fd, "r") as tty_in:
+            kc = KeyControl(send, tty_in, quiet=True)
+            kc.single_keys()
+            kc.start_reader()
+            before = (os.sched_getscheduler(0), os.sched_getparam(0).sched_priority)
+            kc.poll(0.01)                                   # the wait loop's thread: raised until close()
+            during = (os.sched_getscheduler(0), os.sched_getparam(0).sched_priority)
+            os.write(master_fd, b"e")
+            assert _wait_for(lambda: len(kc.results) == 1)
+            os.write(master_fd, b"zc")
+            assert _wait_for(lambda: len(kc.results) == 2)
+            kc.close()
+    finally:
+        os.close(master_fd)
+    assert [w for w, _, _ in seen] == ["stop", "clear"]
+    assert (os.sched_getscheduler(0), os.sched_getparam(0).sched_priority) == before     # given back
+    if kc.reader_warning is None:                       # root or CAP_SYS_NICE (these machines: root)
+        assert all(pol == os.SCHED_FIFO and prio == PRIORITY for _, pol, prio in seen), seen
+        assert during == (os.SCHED_FIFO, PRIORITY)
+    else:
+        assert "SCHED_FIFO" in kc.reader_warning
+    assert not kc._reader.is_alive()
+
+
+def test_estop_keys_reach_both_sides_through_their_local_sockets(tmp_path):
+    """KeyControl.open on a terminal, two sides' Estop with real local sockets polled from a thread: 'e' is
+    applied and acknowledged by both, 'c' clears both; what the demo prints says so."""
+    import pty
+    import threading
+
+    from link.estop import open_side_estop
+    from teleop.keys import KeyControl, _describe
+    d = str(tmp_path / "s")
+    sides = {r: open_side_estop("keys1", r, None, None, directory=d) for r in ("master", "slave")}
+    halt = threading.Event()
+
+    def loop():
+        k = 0
+        while not halt.is_set():
+            k += 5
+            for e in sides.values():
+                e.poll(k)
+            halt.wait(0.0005)
+
+    t = threading.Thread(target=loop, daemon=True)
+    t.start()
+    master_fd, slave_fd = pty.openpty()
+    try:
+        with os.fdopen(slave_fd, "r") as tty_in:
+            kc = KeyControl.open("keys1", "tcp/127.0.0.1:1", stdin=tty_in, quiet=True, directory=d,
+                                 zenoh_fallback=False)
+            os.write(master_fd, b"e")
+            assert _wait_for(lambda: len(kc.results) == 1)
+            stopped = {r: e.latch.active for r, e in sides.items()}
+            os.write(master_fd, b"c")
+            assert _wait_for(lambda: len(kc.results) == 2)
+            kc.close()
+    finally:
+        os.close(master_fd)
+        halt.set()
+        t.join(5)
+        for e in sides.values():
+            e.close()
+    assert stopped == {"master": True, "slave": True}
+    assert not any(e.latch.active for e in sides.values())
+    for res in kc.results:
+        assert res["both"] and {e["via"] for e in res["sides"].values()} == {"local"}, res
+        assert _describe(res).startswith("applied by both sides (master ")
+    assert [res["command"] for res in kc.results] == ["stop", "clear"]
