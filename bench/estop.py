@@ -281,9 +281,11 @@ def _renice_threads(pid: int, nice: int) -> int:
 
 
 def measure(case: str, tries: int, root: Path | None = None, old_commit: str = OLD_COMMIT,
-            load_factor: float = LOAD_FACTOR, timeout_s: float = 90.0, zenoh_nice: int | None = None) -> dict:
+            load_factor: float = LOAD_FACTOR, timeout_s: float = 90.0, zenoh_nice: int | None = None,
+            keep: bool = False) -> dict:
     """Run one case (see the module docstring); the per-command records and a summary row. ``zenoh_nice``:
-    renice the side processes' threads (their Zenoh runtime; the loop is FIFO) once they run."""
+    renice the side processes' threads (their Zenoh runtime; the loop is FIFO) once they run; ``keep``: keep
+    the run folders (sides' summaries and logs; ``row["tmp"]``), else they are removed."""
     tmp = Path(tempfile.mkdtemp(prefix=f"bench-estop-{case}-"))
     root = Path(root or ROOT)
     if case == "old":
@@ -390,7 +392,11 @@ def measure(case: str, tries: int, root: Path | None = None, old_commit: str = O
             summaries[role] = None
     _attach(records, summaries, start_at)
     row = _row(case, records, summaries, load_info, tries)
-    row["tmp"] = str(tmp)
+    if keep:
+        row["tmp"] = str(tmp)
+    else:
+        import shutil
+        shutil.rmtree(tmp, ignore_errors=True)
     if zenoh_nice is not None:
         row["name"] = f"{case}+nice{zenoh_nice}"
         row["sides_zenoh_nice"] = zenoh_nice
@@ -498,6 +504,7 @@ def main(argv=None) -> int:
     ap.add_argument("--old-commit", default=OLD_COMMIT)
     ap.add_argument("--load", type=float, default=LOAD_FACTOR, help="load factor (workers per CPU)")
     ap.add_argument("--json", default=None, help="write rows and per-command records here")
+    ap.add_argument("--keep", action="store_true", help="keep each case's run folder (printed in the JSON)")
     ap.add_argument("--zenoh-nice", type=int, default=None,
                     help="renice the sides' threads (their Zenoh runtime) to this once they run")
     ap.add_argument("--keys-driver", action="store_true", help=argparse.SUPPRESS)
@@ -510,7 +517,8 @@ def main(argv=None) -> int:
     rows = []
     for case in (a.case or DEFAULT_CASES):
         tries = a.tries if a.tries is not None else (3 if case == "old" else 20)
-        r = measure(case, tries, root=a.root, old_commit=a.old_commit, load_factor=a.load, zenoh_nice=a.zenoh_nice)
+        r = measure(case, tries, root=a.root, old_commit=a.old_commit, load_factor=a.load, zenoh_nice=a.zenoh_nice,
+                    keep=a.keep)
         rows.append(r["row"])
         out["cases"][case] = r
         print(format_table([r["row"]]).splitlines()[-1], flush=True)
