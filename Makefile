@@ -29,3 +29,10 @@ bench: $(STAMP)
 
 clean:
 	rm -rf $(VENV) runs .pytest_cache
+
+## make compose-demo: the demo as containers (docker-compose.yml): builds the image (BASE=IMAGE overrides its
+## base, BASE=local builds on a Debian base made here with debootstrap; RELAY=1 runs master -> link -> slave),
+## runs it, checks it like `make demo`, prints the run folder and tears everything down (docs/compose.md)
+.PHONY: compose-demo
+compose-demo: $(STAMP)
+	$(BIN)/python tests/compose/compose_demo.py $(if $(BASE),--base $(BASE)) $(if $(RELAY),--relay)
