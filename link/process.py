@@ -249,8 +249,10 @@ def _run(role, build_side, scenario_cls, args) -> int:
     signal.signal(signal.SIGTERM, on_signal)
     hs = Handshake(role, 0, HelloChannel(transport._session, *hello_keys(args.session, role,
                                                                           node_params.placement)))
-    from link.estop import Estop, ZenohKeyChannel, estop_key   # teleop/<session>/estop on the same session
-    estop = Estop(ZenohKeyChannel(transport._session, estop_key(args.session)), key=msg_key)
+    from link.estop import open_side_estop   # its host-local stop socket, and teleop/<session>/estop on this session
+    estop = open_side_estop(args.session, role, transport._session, msg_key)
+    for w in estop.warnings:
+        print(f"teleop-{role}: warning: {w}", file=sys.stderr)
     if not args.no_realtime:
         for w in realtime_setup(priority=LOOP_PRIORITY, cpu=plan.loop):
             print(f"teleop-{role}: warning: {w}", file=sys.stderr)
@@ -274,6 +276,7 @@ def _run(role, build_side, scenario_cls, args) -> int:
         except HandshakeError as e:
             print(f"teleop-{role}: error: {e}", file=sys.stderr, flush=True)
             telemetry.close()
+            estop.close()
             transport.close()
             (out / "summary.json").write_text(json.dumps(_jsonable({
                 "side": role, "pid": os.getpid(), "error": str(e), "ticks_run": 0, "ticks_logged": 0,
@@ -375,6 +378,7 @@ def _run(role, build_side, scenario_cls, args) -> int:
             except Exception:
                 pass
         hs.ch.close()
+        estop.close()
         transport.close()
         (out / "scenario.toml").write_text(dump_toml(to_dict(sc)))
         (out / "summary.json").write_text(json.dumps(_jsonable(summary), indent=2, allow_nan=False))

@@ -493,6 +493,10 @@ def _error(msg: str) -> int:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    args_in = list(sys.argv[1:] if argv is None else argv)
+    if args_in[:1] == ["estop"]:   # the stop path: skip build_parser's imports (0.4 s CPU, seconds under load)
+        from teleop.estop import main as estop_main
+        return estop_main(args_in[1:], exit_hard=argv is None)
     parser = build_parser()
     try:
         args = parser.parse_args(argv)

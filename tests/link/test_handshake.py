@@ -76,7 +76,7 @@ def test_late_master_adopts_the_running_slave_timeline():
 
 def test_no_peer_is_one_clear_error():
     world = World(0.0, 0.001)
-    h = Handshake("master", 1, world.channel("master"), clock=world.clock("master"))
+    h = Handshake("master", 1, world.channel("master"))      # real clock: the timeout is real time
     with pytest.raises(HandshakeError, match="no slave answered within 0.05 s .heard nothing. on session"):
         h.wait(0.05, "on session 'x'")
 
