@@ -19,6 +19,7 @@ container, no network); the relay run must show frames forwarded by the relay. S
 no engine, docker-compose, base image or debootstrap is available. TELEOP_COMPOSE_DEMO=0 skips them too.
 """
 
+import contextlib
 import json
 import os
 import re
@@ -164,20 +165,19 @@ def test_relay_commands_run_locally(tmp_path):
 # ------------------------------------------------------------------------------------------------ a real engine
 @pytest.fixture(scope="module")
 def engine():
+    """The engine and the base image, under the machine-wide lock (taken first: a concurrent session's test may
+    have started the daemon it sees and stop it when done)."""
     if os.environ.get("TELEOP_COMPOSE_DEMO", "1") == "0":
         pytest.skip("TELEOP_COMPOSE_DEMO=0")
-    try:
-        e = cdemo.engine(start=True)
-    except cdemo.Unavailable as exc:
-        pytest.skip(f"no Docker engine: {exc}")
-    try:
-        with cdemo.machine_lock():
+    with contextlib.ExitStack() as stack:
+        try:
+            stack.enter_context(cdemo.machine_lock())
+            e = cdemo.engine(start=True)
+            stack.callback(e.close)
             base = cdemo.ensure_base(e)
-            yield e, base
-    except cdemo.Unavailable as exc:
-        pytest.skip(str(exc))
-    finally:
-        e.close()
+        except cdemo.Unavailable as exc:
+            pytest.skip(f"no Docker engine or base image: {exc}")
+        yield e, base
 
 
 def _demo(engine, tmp_path, profile, **kw):

@@ -98,6 +98,8 @@ class Engine:
                 self.daemon.kill()
                 self.daemon.wait()
         self.daemon = None
+        with contextlib.suppress(OSError):
+            os.unlink(self.daemon_log)
 
 
 def _answers(docker: str) -> bool:
