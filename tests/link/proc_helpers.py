@@ -47,14 +47,25 @@ def child_env(tmp: Path | None = None) -> dict:
     return env
 
 
+#: The node's overload supervisor off (the drive's command watchdog stays): the real-process tests of other
+#: features (e-stop, restarts, faults, relay) assert normal operation around their event, and on a loaded CI
+#: machine the supervisor would rightly put the sides safe under them. The supervisor has its own tests:
+#: tests/link/test_overload.py (lockstep, injected misses, and real processes with a real overrun).
+OVERLOAD_OFF = ("node.overload_enter_fraction=1.0", "node.overload_max_gap_ms=1000000",
+                "node.overload_max_timeouts=1000000000")
+
+
 def side_args(role: str, out: Path, session: str, *, listen: str | None = None, connect: str | None = None,
               scenario: Path | str | None = DEMO_SCENARIO, overrides=(), duration_s: float | None = None,
               start_at: float | None = None, rerun: str = "off", watchdog_ms: float | None = None,
-              realtime: bool = True, extra=()) -> list[str]:
-    """The command line of ``python -m ROLE`` with these options."""
+              realtime: bool = True, extra=(), overload: bool = False) -> list[str]:
+    """The command line of ``python -m ROLE`` with these options (``overload``: keep the overload supervisor;
+    off by default, see :data:`OVERLOAD_OFF`)."""
     a = [sys.executable, "-m", role, "--session", session, "--out", str(out), "--rerun", rerun]
     if scenario is not None:
         a += ["--scenario", str(scenario)]
+    for o in (() if overload else OVERLOAD_OFF):
+        a += ["--set", o]
     for o in overrides:
         a += ["--set", o]
     if duration_s is not None:

@@ -14,6 +14,8 @@ time for 300 ms, and the peer ramps back in).
 from __future__ import annotations
 
 import math
+import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -25,6 +27,8 @@ from experiments.lockstep import miss_pattern, run_nodes
 from link.process import load_scenario
 from link.scenario import BilateralScenario
 from teleop.demo import default_scenario_path
+
+sys.path.insert(0, str(Path(__file__).parent))   # proc_helpers
 
 LIMIT = 0.03
 UNSAFE = ["slave.drive.on_timeout=hold", "master.drive.on_timeout=hold", "node.overload_enter_fraction=1.0",
@@ -136,3 +140,39 @@ def test_overload_params_are_checked():
         apply_overrides(BilateralScenario(), ["node.overload_enter_fraction=1.5"])
     with pytest.raises(Exception, match="on_timeout"):
         apply_overrides(BilateralScenario(), ["slave.drive.on_timeout=explode"])
+
+
+def test_real_processes_a_stopped_slave_brakes_and_recovers(tmp_path, load_harness):
+    """Real processes beside the load harness, and a real overrun: the slave process is SIGSTOPped for 40 ms
+    while it holds the wall. Its node must see the overrun (overload safe state entered), its contact force
+    must stay within 1.1x the limit over the whole run, and every tick must be logged."""
+    import os
+    import signal
+    import time
+    import uuid
+
+    import proc_helpers as ph
+    procs = ph.Procs(ph.child_env(tmp_path))
+    try:
+        session = "o" + uuid.uuid4().hex[:10]
+        ep = f"tcp/127.0.0.1:{ph.free_port()}"
+        s = procs.start_side("slave", tmp_path / "slave", session, listen=ep, duration_s=10.0, overload=True)
+        m = procs.start_side("master", tmp_path / "master", session, connect=ep, duration_s=10.0, overload=True)
+        t_end = time.monotonic() + 90
+        while time.monotonic() < t_end and "tick 0 in" not in ph.log_text(tmp_path / "slave"):
+            time.sleep(0.1)
+        time.sleep(7.0)                 # tick 0 is 1 s after the handshake; the demo holds the wall at 5-8 s
+        os.kill(s.pid, signal.SIGSTOP)
+        time.sleep(0.04)
+        os.kill(s.pid, signal.SIGCONT)
+        assert ph.Procs.wait(s, 120) == 0, ph.log_text(tmp_path / "slave")
+        assert ph.Procs.wait(m, 60) == 0, ph.log_text(tmp_path / "master")
+    finally:
+        procs.cleanup()
+    summ = ph.read_summary(tmp_path / "slave")
+    assert summ["ticks_logged"] == summ["ticks_run"]
+    assert summ["overload"]["entries"] >= 1
+    assert max(e["gap_ms"] for e in summ["overload"]["first"]) > 5.0 or summ["overload"]["entries"] > 1
+    rec = ph.read_records(tmp_path / "slave")
+    assert np.max(np.abs(rec["force/true"])) <= 1.1 * LIMIT
+    assert -0.5 <= np.min(rec["position/true"]) and np.max(rec["position/true"]) <= 1.5
