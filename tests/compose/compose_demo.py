@@ -264,8 +264,8 @@ def run(e: Engine, base: str, out: Path, profile: str = "inline", project: str |
         rt_period_us: int = RT_PERIOD_US, estop_after_s: float | None = None) -> Run:
     """Build and run the compose demo (``profile`` inline or relay) with the run folder ``out``; always tears
     down. ``host_check``: a Zenoh client on the host asks for the slave's token through its published port;
-    ``estop_after_s``: that long after the start, ``teleop estop`` on the host stops both sides through the same
-    port. ``echo(line)`` reports progress."""
+    ``estop_after_s``: that long after both loops run, ``teleop estop`` on the host stops both sides through the
+    same port. ``echo(line)`` reports progress."""
     say = echo or (lambda s: None)
     out = Path(out).resolve()
     out.mkdir(parents=True, exist_ok=True)
@@ -274,7 +274,10 @@ def run(e: Engine, base: str, out: Path, profile: str = "inline", project: str |
     log = open(out / "compose.log", "w")
     ctx_dir = tempfile.TemporaryDirectory(prefix="teleop-compose-ctx-")
     ctx = make_context(Path(ctx_dir.name), ca, src)
-    rt_why = rt_budget(e, base) if rt else "real-time budget not requested"
+    try:
+        rt_why = rt_budget(e, base) if rt else "real-time budget not requested"
+    except subprocess.TimeoutExpired:
+        rt_why = "the real-time budget probe did not answer within 60 s"
     if rt_why:
         r.notes.append(rt_why)
     files = [ctx / "docker-compose.yml"]
