@@ -45,9 +45,16 @@ def test_both_sides_ran_as_separate_processes_and_exchanged(demo):
 def test_the_reflex_holds_across_processes(demo):
     """20 ms each way, 1 % loss: the slave's contact force stays bounded by its reflex limit."""
     _, out = demo
-    met = json.loads((out / "metrics.json").read_text())["metrics"]
+    doc = json.loads((out / "metrics.json").read_text())
+    met = doc["metrics"]
     assert met["peak_slave_force"] <= 1.7 * met["force_limit"]
-    assert met["peak_slave_force"] > 0.5 * met["force_limit"]      # the operator did push the slave into the wall
+    s = json.loads((out / "slave" / "summary.json").read_text())
+    if s["overload"]["ticks"] < 0.2 * s["ticks_run"]:
+        assert met["peak_slave_force"] > 0.5 * met["force_limit"]  # the operator did push the slave into the wall
+    else:
+        # a host that cannot keep the loop's time (seen: 26-32 % misses on an idle but throttled VM): the slave
+        # is held in its overload safe state instead of pushing, and the run must say so
+        assert any("overload safe state" in f for f in doc["faults"]["slave"]), doc["faults"]
 
 
 def test_recordings_verify_and_hold_both_sides(demo):
