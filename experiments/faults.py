@@ -89,11 +89,13 @@ def hold_scenario(**changes) -> BilateralScenario:
     sc = merge(BilateralScenario(), load_toml(DEMO_SCENARIO))
     sc = merge(sc, {"master": {"hand": {"intent": {"kind": "keyframes", "times_s": [0.0, 1.0, 3.5, 1000.0],
                                                    "values": [0.0, 0.0, 1.25, 1.25]}}}})
-    # the catalogue measures link and process faults against fixed goals: the node's overload supervisor is off
-    # here, so the host's own overruns (a fault class of their own: tests/link/test_overload.py) do not put the
-    # sides safe under the measurement; the drive's command watchdog stays on
+    # the catalogue measures link and process faults against fixed goals: the timing guards (the node's overload
+    # supervisor, the drives' command watchdogs) are off here, so the host's own overruns (a fault class of
+    # their own: tests/link/test_overload.py) do not brake or hold the sides safe under the measurement
     sc = sc.replace(node=dataclasses.replace(sc.node, overload_enter_fraction=1.0, overload_max_gap_ms=1e6,
-                                             overload_max_timeouts=10**9))
+                                             overload_max_timeouts=10**9),
+                    master=dataclasses.replace(sc.master, drive=dataclasses.replace(sc.master.drive, on_timeout="hold")),
+                    slave=dataclasses.replace(sc.slave, drive=dataclasses.replace(sc.slave.drive, on_timeout="hold")))
     return sc.replace(**changes) if changes else sc
 
 

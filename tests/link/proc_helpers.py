@@ -47,12 +47,15 @@ def child_env(tmp: Path | None = None) -> dict:
     return env
 
 
-#: The node's overload supervisor off (the drive's command watchdog stays): the real-process tests of other
-#: features (e-stop, restarts, faults, relay) assert normal operation around their event, and on a loaded CI
-#: machine the supervisor would rightly put the sides safe under them. The supervisor has its own tests:
-#: tests/link/test_overload.py (lockstep, injected misses, and real processes with a real overrun).
+#: The timing guards off (the node's overload supervisor, and the drives' command watchdogs holding the last
+#: command as before issue 9): the real-process tests of other features (e-stop, restarts, faults, relay,
+#: distributed vs lockstep) assert normal operation around their event, and on a loaded CI machine the guards
+#: would rightly brake or hold the sides safe under them (seen: hold drift and distributed/lockstep ratios
+#: off by the braking on >1 ms overruns). The guards have their own tests: tests/link/test_overload.py
+#: (lockstep with injected misses, and real processes with a real overrun).
 OVERLOAD_OFF = ("node.overload_enter_fraction=1.0", "node.overload_max_gap_ms=1000000",
-                "node.overload_max_timeouts=1000000000")
+                "node.overload_max_timeouts=1000000000", "slave.drive.on_timeout=hold",
+                "master.drive.on_timeout=hold")
 
 
 def side_args(role: str, out: Path, session: str, *, listen: str | None = None, connect: str | None = None,
