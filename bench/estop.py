@@ -119,16 +119,8 @@ def _side_argv(root: Path, role: str, out: Path, session: str, ep: str, start_at
 
 
 def _stop(p: subprocess.Popen, grace_s: float = 20.0) -> None:
-    if p.poll() is None:
-        try:
-            p.send_signal(signal.SIGINT)
-            p.wait(timeout=grace_s)
-        except subprocess.TimeoutExpired:
-            p.kill()
-    try:
-        p.wait(timeout=10)
-    except subprocess.TimeoutExpired:
-        pass
+    from link.process import stop_process      # SIGINT, SIGKILL after grace_s, always reaped
+    stop_process(p, grace_s)
 
 
 class _Load:
