@@ -34,7 +34,8 @@ The latch (:class:`EstopLatch`, pure: no clock, no I/O; times are passed in)
       cannot run on alone. Flag edges arriving within ``clear_grace_s`` after a clear are ignored: they are
       the peer's last stopped messages still in flight (links with up to 1 s of delay);
     * every change is kept as an event ``{tick, kind, source, event_id, sender, latency_ms}`` for the
-      side's summary.
+      side's summary (``kind`` stop, clear or clear_refused; ``source`` command, peer or file: a stop file, or
+      a command its peer made from one, sender ``file:<role>``).
 
 The channels (:class:`Estop`: latch + channels, polled by the loop thread itself)
     * the **host-local channel** (:class:`LocalChannel`): each side process binds a non-blocking ``AF_UNIX``
@@ -48,6 +49,27 @@ The channels (:class:`Estop`: latch + channels, polled by the loop thread itself
       session), for tools on other hosts: its subscriber is a native ring drained by ``poll`` (~0.3 us when
       empty).
 
+    * the **stop file** (:class:`StopFile`): ``<dir>/<session>.stop`` in the same directory (:func:`stop_file_path`).
+      Creating it stops both sides with no new process anywhere: ``: > <dir>/<session>.stop`` is a shell builtin
+      (:func:`stop_command`, printed by ``teleop demo``), so an already open terminal stops a loaded machine as
+      fast as its shell gets the CPU (issue 9: a one-shot ``teleop estop`` from an ordinary shell took seconds
+      to start). The loop checks it itself on every ``every``-th poll (4: every 2 ms at the default
+      ``estop_poll_ms``; a ``faccessat`` of ~2 us, none while stopped). The file is a level, never an edge: a
+      side whose latch is released while the file exists latches again (source ``"file"``, event id
+      ``max(st_mtime_ns, last id + 1)``, ``issued_s`` from the file's mtime, so the latency counts from when
+      the shell wrote it; the kernel's coarse timestamps put the mtime up to a jiffy (~4 ms) early), and a
+      clear that arrives while it exists is refused (event ``clear_refused``; the side then issues a stop newer
+      than that clear, so a peer that applied the clear stops again). Removing the file does not clear
+      anything: only a clear does (``teleop estop --clear`` removes the file first, then sends it). The stop
+      goes through the latch and is forwarded like any command (its frame is made and signed by the side,
+      sender ``file:<role>``), so the peer stops too even on another host. Only an entry owned by the side's
+      own uid or by root counts (the directory is 0700 by default; in a shared one, another user's file is
+      ignored and counted, as their datagrams are refused by the socket's mode 0600); any type of entry counts
+      (a directory at that path stops too, with a warning: it is still there), its contents are never read.
+      A side that starts while the file exists starts stopped and says so (a warning line, ``stop_file
+      .present_at_start`` in its summary, the event at its first poll): the file may be a live stop of a
+      session that is being restarted, and only a clear can tell the two apart.
+
     ``poll(tick)`` drains both, applies the commands and returns whether the stop is latched. A side forwards
     every command it newly applies, bytes unchanged (a signature stays valid): on Zenoh (Zenoh peers do not
     route between their neighbours, measured with 1.10: a tool connected to the slave is not heard by the
@@ -55,13 +77,14 @@ The channels (:class:`Estop`: latch + channels, polled by the loop thread itself
     echo) and to the other sides of its session on the local directory. While stopped a side re-publishes its
     latched command on Zenoh every ``republish_s`` (a restarted peer learns the event id and can then be
     cleared), and after a clear it re-publishes the clear for ``clear_repeat_s``.
-    :func:`open_side_estop` builds a side's :class:`Estop` with both channels.
+    :func:`open_side_estop` builds a side's :class:`Estop` with both channels and the stop file.
 
 Limitations: the latency figure needs both processes on one host (one ``CLOCK_MONOTONIC``); through a
 ``teleop-link`` relay (``placement = "relay"``) the estop frames are not relayed, and a side not directly
 connected to the tool learns the stop from its peer's flag only (one link delay later). The local channel is
 open to the processes that may write into its directory (by default the same user on the host); with a key
-(the secure profile) its frames must carry the HMAC like the Zenoh ones.
+(the secure profile) its frames must carry the HMAC like the Zenoh ones. The stop file is not signed: whoever
+may write the directory can stop (never clear) the sides through it, the secure profile included.
 """
 
 from __future__ import annotations
@@ -83,7 +106,8 @@ from common.messages import MAC_LEN, MAX_SENDER_LEN, MIN_KEY_LEN, REASONS, Decod
 __all__ = ["ESTOP_TAG", "ESTOP_ACK_TAG", "ESTOP_SCHEMA", "STOP", "CLEAR", "EstopCommand", "EstopAck", "EstopLatch",
            "Estop", "ZenohKeyChannel", "LocalChannel", "EstopSender", "encode_estop", "decode_estop",
            "encode_estop_ack", "decode_estop_ack", "try_decode_any", "estop_key", "new_event_id", "local_dir",
-           "find_local_sides", "open_side_estop"]
+           "find_local_sides", "open_side_estop", "StopFile", "stop_file_path", "stop_command", "STOP_SUFFIX",
+           "FILE_SENDER_PREFIX"]
 
 ESTOP_TAG = 3
 """Type tag of an estop frame (after MASTER_TAG 1 and SLAVE_TAG 2 of common.messages)."""
@@ -105,6 +129,12 @@ LOCAL_SUFFIX = ".sock"
 TOOL_PREFIX = ".tool-"
 """A tool's own (reply) socket in the directory: ``.tool-<pid>-<hex>.sock`` (never a session name: those
 cannot start with a dot)."""
+STOP_SUFFIX = ".stop"
+"""The stop file of a session in the local directory: ``<session>.stop`` (:class:`StopFile`)."""
+FILE_SENDER_PREFIX = "file:"
+"""Sender of the command a side makes from its stop file (``file:<role>``): its peer labels the event ``file``."""
+FILE_EVERY_POLLS = 4
+"""The stop file is checked on every 4th poll: every 2 ms at the default ``estop_poll_ms`` (0.5)."""
 _MAX_LOCAL_PER_POLL = 16      # datagrams taken per poll (the rest wait for the next poll: a flood cannot hold
                               # the loop; the socket's queue is short, net.unix.max_dgram_qlen, 10 by default)
 _UNIX_PATH_MAX = 107
@@ -363,7 +393,8 @@ class EstopLatch:
         if cmd.command == STOP:
             if not self.active:
                 self.active = True
-                self._event(tick, "stop", "command", cmd.event_id, cmd.sender, latency_ms)
+                source = "file" if cmd.sender.startswith(FILE_SENDER_PREFIX) else "command"
+                self._event(tick, "stop", source, cmd.event_id, cmd.sender, latency_ms)
         else:
             if self.active:
                 self.active = False
@@ -394,10 +425,11 @@ class Estop:
     :class:`LocalChannel` (``recv() -> [(frame, address)]``, ``reply(address, frame)``, ``send_peers(frame)``)
     or None; ``name``: this side's role, the sender of its acknowledgements (None: it sends none);
     ``republish_s``: while stopped, re-send the latched command this often (Zenoh); ``clear_repeat_s``: after a
-    clear, keep re-sending it this long; ``key``: HMAC key the frames must carry (None: unsigned)."""
+    clear, keep re-sending it this long; ``key``: HMAC key the frames must carry (None: unsigned);
+    ``stopfile``: a :class:`StopFile` (``present() -> stat_result | None``, ``every``) or None."""
 
     def __init__(self, channel, key: bytes | None = None, republish_s: float = 0.05, clear_repeat_s: float = 2.0,
-                 clear_grace_s: float = 1.0, local=None, name: str | None = None) -> None:
+                 clear_grace_s: float = 1.0, local=None, name: str | None = None, stopfile=None) -> None:
         _check_key(key)
         for n, v in (("republish_s", republish_s), ("clear_repeat_s", clear_repeat_s)):
             if not (v > 0.0 and math.isfinite(v)):
@@ -423,6 +455,12 @@ class Estop:
         self._fwd_acks: dict[str, tuple] = {}
         self._last_pub_s = -math.inf
         self._applied_at_s = -math.inf
+        self.stopfile = stopfile
+        self._file_every = max(1, int(getattr(stopfile, "every", 1)))
+        self._file_count = self._file_every - 1     # the first poll checks the file (a stale one: tick 0)
+        self.file_stops = 0
+        self.clears_refused = 0
+        self._refused_id = 0
 
     @property
     def active(self) -> bool:
@@ -444,6 +482,15 @@ class Estop:
             now_s = time.monotonic() if now_s is None else now_s
             for f in frames:
                 self._frame(f, tick, now_s, None)
+        if self.stopfile is not None:
+            self._file_count += 1
+            if self._file_count >= self._file_every:
+                self._file_count = 0
+                if not self.latch.active:              # nothing to check while stopped: a clear checks it
+                    st = self.stopfile.present()
+                    if st is not None:
+                        now_s = time.monotonic() if now_s is None else now_s
+                        self._file_stop(st, tick, now_s)
         if self.latch.frame is not None and self.channel is not None:
             now_s = time.monotonic() if now_s is None else now_s
             if now_s - self._last_pub_s >= self.republish_s and (
@@ -463,13 +510,47 @@ class Estop:
             if addr is None and msg.sender != self.name:
                 self._forward_ack(msg, f, now_s)
             return
-        if self.latch.offer(msg, bytes(f), tick, now_s):
+        if msg.command == CLEAR and self.stopfile is not None and msg.event_id > self.latch.event_id:
+            st = self.stopfile.present()
+            if st is not None:                         # the stop file is there: a clear cannot release it
+                if msg.event_id != self._refused_id:
+                    self._refused_id = msg.event_id
+                    self.clears_refused += 1
+                    self.latch._event(tick, "clear_refused", "file", msg.event_id, msg.sender, None)
+                    self._file_stop(st, tick, now_s, after=msg.event_id)   # newer than the clear: the peer
+                self._ack(msg, addr)                                        # stops again if it applied it
+                return
+        self._apply(msg, bytes(f), tick, now_s)
+        self._ack(msg, addr)
+
+    def _apply(self, msg: EstopCommand, frame: bytes, tick: int, now_s: float) -> None:
+        """Offer ``msg`` to the latch; forward it when it was applied."""
+        if self.latch.offer(msg, frame, tick, now_s):
             self._applied_at_s = now_s
             self.forwarded += 1
             if self.channel is not None:
                 self._publish(self.latch.frame, now_s)     # forward to the Zenoh neighbours
             if self.local is not None:
                 self.local.send_peers(self.latch.frame)   # and to the other sides on this host
+
+    def _file_stop(self, st, tick: int, now_s: float, after: int = 0) -> None:
+        """Latch the stop the stop file asks for (``st``: its lstat), as a command of this side's own making
+        (sender ``file:<role>``, signed with the key), forwarded like any other; ``after``: an event id it
+        must supersede (a refused clear)."""
+        try:
+            age_s = max(0.0, (time.time_ns() - st.st_mtime_ns) * 1e-9)   # mtime: the wall clock
+            issued = min(max(0.0, now_s - age_s), 1e10) if not after else min(now_s, 1e10)
+            eid = min(max(int(st.st_mtime_ns), self.latch.event_id + 1, after + 1, 1), _U63)
+            cmd = EstopCommand(sender=FILE_SENDER_PREFIX + (self.name or "side"), event_id=eid, command=STOP,
+                               issued_s=float(issued))
+            frame = encode_estop(cmd, self.key)
+        except Exception:       # cannot happen for a valid name; the loop must not die of it
+            return
+        self.file_stops += 1
+        self._apply(cmd, frame, tick, now_s)
+
+    def _ack(self, msg: EstopCommand, addr) -> None:
+        """Tell the sender (``addr``: local socket address, None: Zenoh) what this side now holds."""
         if self.name is None or (addr is not None and (not addr or self.local.is_side(addr))):
             return      # no name, an unnamed local sender, or a peer side's forward: nobody to tell
         try:
@@ -513,7 +594,10 @@ class Estop:
         out.update({"frames_received": self.frames, "forwarded": self.forwarded, "acks_sent": self.acks_sent,
                     "acks_received": self.acks_received, "acks_forwarded": self.acks_forwarded,
                     "rejected_by_reason": {k: v for k, v in self.rejects.items() if v},
-                    "local": self.local.summary() if self.local is not None else None})
+                    "local": self.local.summary() if self.local is not None else None,
+                    "stop_file": (dict(self.stopfile.summary(), stops=self.file_stops,
+                                       clears_refused=self.clears_refused)
+                                  if self.stopfile is not None else None)})
         if self.local is not None:
             out["local"]["frames"] = self.local_frames
         return out
@@ -704,12 +788,119 @@ class LocalChannel:
                 pass
 
 
+def stop_file_path(session: str, directory: str | os.PathLike | None = None) -> str:
+    """``<dir>/<session>.stop``: the session's stop file (``dir`` as :func:`local_dir`; the session name is
+    validated, so the name cannot leave the directory)."""
+    estop_key(session)
+    return os.path.join(local_dir(directory), session + STOP_SUFFIX)
+
+
+def stop_command(session: str, directory: str | os.PathLike | None = None) -> str:
+    """The shell command that stops both sides of ``session`` with no process start: ``: > PATH`` (``:`` and
+    the redirection are builtins of every POSIX shell; PATH quoted for it)."""
+    import shlex
+    return ": > " + shlex.quote(stop_file_path(session, directory))
+
+
+def _ago(seconds: float) -> str:
+    if seconds < 120:
+        return f"{seconds:.1f} s"
+    if seconds < 7200:
+        return f"{seconds / 60:.0f} min"
+    return f"{seconds / 3600:.1f} h"
+
+
+class StopFile:
+    """The session's stop file ``<dir>/<session>.stop`` (see the module docstring), checked by the loop.
+
+    ``present()``: the entry's ``lstat`` if it is there and counts as a stop (owned by this process's euid or
+    by root), else None; never raises. Its cost: one ``faccessat`` (~2 us) when the file is absent, an
+    ``lstat`` more when it is there. ``every``: :class:`Estop` calls it on every ``every``-th poll.
+    ``warnings``: what was found at start (the file already there, an entry that is not a regular file,
+    another user's file, a directory others may write). Raises OSError (ConfigError: a bad session name) when
+    the directory cannot be used."""
+
+    def __init__(self, session: str, directory: str | os.PathLike | None = None,
+                 every: int = FILE_EVERY_POLLS) -> None:
+        self.path = stop_file_path(session, directory)
+        self.session = session
+        self.dir = os.path.dirname(self.path)
+        if not (isinstance(every, int) and every >= 1):
+            raise ValueError(f"StopFile every must be an int >= 1, got {every!r}")
+        self.every = every
+        _prepare_dir(self.dir, not directory and not os.environ.get(LOCAL_DIR_ENV))
+        self._uids = (os.geteuid(), 0)
+        self._access = os.access
+        self._lstat = os.lstat
+        self.checks = 0
+        self.seen = 0
+        self.foreign = 0
+        self.errors = 0
+        self.last_problem: str | None = None
+        self.warnings: list[str] = []
+        self.present_at_start = False
+        st = os.stat(self.dir)
+        if st.st_mode & 0o022:
+            self.warnings.append(f"the stop-file directory {self.dir} is writable by other users (mode "
+                                 f"{oct(st.st_mode & 0o7777)[2:]}): a file another user puts at {self.path} is "
+                                 f"ignored, and with it there ': >' of this user cannot stop through it (the "
+                                 f"file keeps its owner); use a directory of mode 0700")
+        clear = f"'teleop estop --clear --session {session}' removes it and releases both sides"
+        try:
+            st = os.lstat(self.path)
+        except FileNotFoundError:
+            return
+        except OSError as e:
+            self.warnings.append(f"cannot check the stop file {self.path} ({e.strerror or e}): stops through it "
+                                 f"may not be seen")
+            return
+        if st.st_uid not in self._uids:
+            self.warnings.append(f"{self.path} belongs to uid {st.st_uid}: ignored (only uid {os.geteuid()} or root "
+                                 f"may stop this side through it); remove it, or ': >' of this user cannot stop "
+                                 f"through it")
+            return
+        self.present_at_start = True
+        age = _ago(max(0.0, time.time() - st.st_mtime))
+        what = ("a directory, not a file, but it still counts" if stat.S_ISDIR(st.st_mode) else
+                "not a regular file, but it still counts" if not stat.S_ISREG(st.st_mode) else "there")
+        how = (f"remove it (rmdir {self.path}), then clear with 'teleop estop --clear --session {session}'"
+               if stat.S_ISDIR(st.st_mode) else clear)
+        self.warnings.append(f"the emergency-stop file {self.path} is {what} (written {age} ago, maybe by an "
+                             f"earlier run): this side starts STOPPED and stays stopped until a clear; {how}")
+
+    def present(self):
+        """The stop file's lstat when it is there and counts, else None (never raises)."""
+        self.checks += 1
+        if not self._access(self.path, os.F_OK, follow_symlinks=False):
+            return None
+        try:
+            st = self._lstat(self.path)
+        except OSError as e:             # removed in between, or the directory changed: not a stop now
+            if not isinstance(e, FileNotFoundError):
+                self.errors += 1
+                self.last_problem = f"cannot check {self.path}: {e.strerror or e}"
+            return None
+        if st.st_uid not in self._uids:
+            self.foreign += 1
+            self.last_problem = f"{self.path} belongs to uid {st.st_uid}: ignored"
+            return None
+        self.seen += 1
+        return st
+
+    def summary(self) -> dict:
+        return {"path": self.path, "every_polls": self.every, "present_at_start": self.present_at_start,
+                "checks": self.checks, "seen": self.seen, "foreign_ignored": self.foreign, "errors": self.errors,
+                "last_problem": self.last_problem}
+
+
 def open_side_estop(session: str, role: str, zenoh_session, key: bytes | None = None,
                     directory: str | os.PathLike | None = None) -> Estop:
     """A side process's :class:`Estop`: the Zenoh channel on ``teleop/<session>/estop`` of its own session
-    (``zenoh_session``; None: none) and its local socket (see :class:`LocalChannel`), acknowledging as
-    ``role``. A local socket that cannot be made is a warning (``estop.warnings``), not an error: the side
-    then hears stops over Zenoh only. Call ``estop.close()`` when the side ends (removes the socket file)."""
+    (``zenoh_session``; None: none), its local socket (see :class:`LocalChannel`) and the session's stop file
+    (:class:`StopFile`), acknowledging as ``role``. A local socket or stop file that cannot be used is a
+    warning (``estop.warnings``), not an error: the side then hears stops over the rest. A stop file already
+    there is a warning too: the side starts stopped. Call ``estop.close()`` when the side ends (removes the
+    socket file; never the stop file)."""
     import atexit
     channel = ZenohKeyChannel(zenoh_session, estop_key(session)) if zenoh_session is not None else None
     warnings = []
@@ -719,7 +910,14 @@ def open_side_estop(session: str, role: str, zenoh_session, key: bytes | None = 
         local = None
         warnings.append(f"no host-local emergency-stop socket ({e}): stops reach this side over Zenoh only, "
                         f"which a loaded machine can delay by seconds")
-    est = Estop(channel, key=key, local=local, name=role)
+    try:
+        stopfile = StopFile(session, directory)
+        warnings += stopfile.warnings
+    except (OSError, ValueError) as e:
+        stopfile = None
+        warnings.append(f"no emergency-stop file ({e}): ': > {local_dir(directory)}/{session}{STOP_SUFFIX}' does "
+                        f"not stop this side")
+    est = Estop(channel, key=key, local=local, name=role, stopfile=stopfile)
     est.warnings = warnings
     if local is not None:
         atexit.register(local.close)

@@ -28,6 +28,14 @@ reported as applied by both sides was applied by both. A stopped side holds (sla
 (master) and stays stopped until a clear, which must be given explicitly; the sides also forward the command
 to each other and re-send it among themselves while they stay stopped.
 
+The **stop file** is the other way to stop from a terminal, with no process start at all: ``: > <dir>/<session>
+.stop`` (a shell builtin; ``teleop demo`` prints it) in the same directory. Each side's loop checks that file
+every 2 ms and latches a stop while it is there (:class:`link.estop.StopFile`); removing it clears nothing.
+``--clear`` removes it first and then sends the clear (a clear the sides get while the file is still there is
+refused: they stay stopped); it refuses to send the clear, exit 1, when the file cannot be removed (a
+directory at that path, no permission), since the sides would stay stopped anyway. A side started while the
+file is there starts stopped and says so.
+
 Exit codes: 0 both sides applied it, 1 not both did within ``--wait-s`` (the message says which did), 2 a
 usage or configuration error.
 
@@ -56,6 +64,7 @@ MAC_LEN = 32
 _U63 = 2**63 - 1
 _U31 = 2**31 - 1
 _SUFFIX = ".sock"
+STOP_SUFFIX = ".stop"
 _TOOL_PREFIX = ".tool-"
 _NAMES = {STOP: "stop", CLEAR: "clear"}
 _SESSION_CHARS = frozenset("ABCDEFGHIJKLMNOPQRSTUVWXYZabcdefghijklmnopqrstuvwxyz0123456789_-")
@@ -233,6 +242,49 @@ def find_sides(session: str, directory: str | None = None) -> list[tuple[str, in
     return out
 
 
+def stop_file_path(session: str, directory: str | None = None) -> str:
+    """As :func:`link.estop.stop_file_path`: ``<dir>/<session>.stop`` (``session`` checked by the caller)."""
+    return os.path.join(local_dir(directory), session + STOP_SUFFIX)
+
+
+def remove_stop_file(session: str, directory: str | None = None) -> dict:
+    """Before a clear: remove the session's stop file (the sides refuse a clear while it is there).
+    ``{path, removed, warning, error}``: ``error`` (the clear must not be sent) when something the sides count
+    as a stop stays there: a directory, or a file this user may not remove; ``warning`` for another user's
+    file, which the sides ignore anyway."""
+    import stat
+    path = stop_file_path(session, directory)
+    out = {"path": path, "removed": False, "warning": None, "error": None}
+    try:
+        st = os.lstat(path)
+    except FileNotFoundError:
+        return out
+    except OSError as e:
+        out["error"] = (f"cannot check the stop file {path} ({e.strerror or e}); the sides stay stopped while it is "
+                        f"there")
+        return out
+    ours = st.st_uid in (os.geteuid(), 0)
+    if stat.S_ISDIR(st.st_mode):
+        if ours:
+            out["error"] = (f"{path} is a directory, not a stop file; the sides count it as a stop and refuse "
+                            f"a clear while it is there: remove it (rmdir {path}) and clear again")
+        else:
+            out["warning"] = f"{path} is a directory of uid {st.st_uid}: the sides ignore it (not removed)"
+        return out
+    try:
+        os.unlink(path)
+        out["removed"] = True
+    except FileNotFoundError:
+        pass
+    except OSError as e:
+        if ours:
+            out["error"] = (f"cannot remove the stop file {path} ({e.strerror or e}); the sides stay stopped "
+                            f"while it is there")
+        else:
+            out["warning"] = f"{path} belongs to uid {st.st_uid}: the sides ignore it (not removed: {e.strerror})"
+    return out
+
+
 def check_session(session: str) -> None:
     if not session or not set(session) <= _SESSION_CHARS:
         raise UsageError(f"session name {session!r}: must be one or more of A-Z a-z 0-9 _ -")
@@ -375,8 +427,12 @@ def issue(session: str, command: int, *, key: bytes | None = None, directory: st
     event_id = max(1, time.time_ns() & _U63) if event_id is None else event_id
     sender = sender or f"estop-{os.getpid()}"
     directory = local_dir(directory)
-    targets = find_sides(session, directory) if use_local else []
+    sf = remove_stop_file(session, directory) if command == CLEAR else None
+    targets = find_sides(session, directory) if use_local and not (sf and sf["error"]) else []
     li = LocalIssue(targets, directory, sender, event_id, command, issued, key)
+    if sf and sf["error"]:                      # the sides would refuse it: say why instead of sending it
+        li.close()
+        return _result(session, command, event_id, issued, {}, li, set(), targets, [], {}, False, directory, sf)
     li.send()                                   # the local stop is out: everything else comes after
     t_sent = time.monotonic()
     found = {t[0] for t in targets}
@@ -388,7 +444,7 @@ def issue(session: str, command: int, *, key: bytes | None = None, directory: st
             li.collect(first - time.monotonic())
     want_zenoh = zenoh == "always" or (zenoh == "auto" and not found >= set(ROLES))
     sides: dict[str, dict] = {}
-    warnings: list[str] = []
+    warnings: list[str] = [sf["warning"]] if sf and sf["warning"] else []
     zres: dict = {}
     import threading
     lock = threading.Lock()
@@ -433,7 +489,7 @@ def issue(session: str, command: int, *, key: bytes | None = None, directory: st
             told = True
             if on_both is not None:
                 on_both(_result(session, command, event_id, issued, sides, li, found, targets, warnings, zres,
-                                want_zenoh, directory))
+                                want_zenoh, directory, sf))
         now = time.monotonic()
         if (now >= end and both) or now >= give_up or (zres.get("error") and not li.targets):
             break
@@ -449,10 +505,11 @@ def issue(session: str, command: int, *, key: bytes | None = None, directory: st
         zt.join(timeout=0.5 if both else 5.0)
     with lock:
         return _result(session, command, event_id, issued, sides, li, found, targets, warnings, zres, want_zenoh,
-                       directory)
+                       directory, sf)
 
 
-def _result(session, command, event_id, issued, sides, li, found, targets, warnings, zres, want_zenoh, directory):
+def _result(session, command, event_id, issued, sides, li, found, targets, warnings, zres, want_zenoh, directory,
+            stop_file=None):
     return {"command": _NAMES[command], "session": session, "event_id": event_id, "issued_s": issued,
             "sent_ms": li.first_sent_ms,
             "both": all(r in sides and sides[r]["applied"] for r in ROLES),
@@ -461,7 +518,7 @@ def _result(session, command, event_id, issued, sides, li, found, targets, warni
             "local": {"dir": directory, "found": [{"role": r, "pid": p} for r, p, _ in li.targets], "sent": li.sent,
                       "errors": dict(li.send_errors)},
             "zenoh": ({k: v for k, v in zres.items() if k != "sides"} if want_zenoh else None),
-            "warnings": list(warnings)}
+            "stop_file": stop_file, "warnings": list(warnings)}
 
 
 def _ensure_path() -> None:
@@ -511,18 +568,26 @@ def report(res: dict, wait_s: float) -> tuple[int, str]:
     """Exit code and the message for ``res``."""
     what = res["command"]
     sides = res["sides"]
+    sf = res.get("stop_file") or {}
+    if sf.get("error"):
+        return 1, f"teleop estop: clear NOT sent: {sf['error']}"
     parts = []
     for r in ROLES:
         e = sides.get(r)
         if e is not None and e["applied"]:
             parts.append(f"{r} {e['ack_ms']:.1f} ms ({'local socket' if e['via'] == 'local' else 'Zenoh'})")
     if res["both"]:
+        removed = f"; stop file {sf['path']} removed" if sf.get("removed") else ""
         return 0, (f"teleop estop: {what} (event {res['event_id']}) applied by both sides: {', '.join(parts)} after "
-                   f"it was issued; each side's summary.json lists its reaction (estop.events)")
+                   f"it was issued{removed}; each side's summary.json lists its reaction (estop.events)")
     missing = []
     for r in ROLES:
         e = sides.get(r)
         if e is not None and e["applied"]:
+            continue
+        if e is not None and what == "clear" and e.get("active"):
+            missing.append(f"{r} refused the clear and stays stopped: its stop file "
+                           f"({sf.get('path') or 'SESSION.stop'}) is there again, or a newer stop came")
             continue
         if e is not None:
             missing.append(f"{r} answered but holds a later event ({e['latched']}): a newer command superseded it")
@@ -724,7 +789,8 @@ def _main(argv, t_start: float, warnings: list[str], exit_hard: bool) -> int:
 
 # ------------------------------------------------------------------------------ the teleop command line
 def _add_arguments(p) -> None:
-    p.add_argument("--clear", action="store_true", help="release a stop (both sides ramp back in)")
+    p.add_argument("--clear", action="store_true", help="release a stop (removes the session's stop file first; "
+                                                         "both sides ramp back in)")
     p.add_argument("--session", default="default", help="session name of the running sides (default: default)")
     p.add_argument("--connect", metavar="ENDPOINT", action="append", default=[],
                    help=f"Zenoh endpoint of a side to reach (repeatable); given, the command goes over Zenoh too "
@@ -759,7 +825,9 @@ def add_command(sub) -> None:
                     "sides applied it and how fast; exit 0 only when both did.",
         epilog="Examples:\n  teleop estop --session demo1234\n  teleop estop --clear --session demo1234\n"
                "  teleop estop --connect tcp/10.0.0.2:7447\n"
-               "  chrt -f 90 python -m teleop.estop --session demo1234   (a loaded machine)")
+               "  chrt -f 90 python -m teleop.estop --session demo1234   (a loaded machine)\n"
+               "  : > /tmp/teleop-estop-$UID/demo1234.stop   (bash builtins: no process start at all; "
+               "teleop demo prints it)")
     _add_arguments(p)
     p.set_defaults(func=run)
 

@@ -160,12 +160,13 @@ def _scenario(**kw):
 class _Pair:
     """Master and slave nodes stepping in lockstep, their states over InMemoryTransport, estop over a bus."""
 
-    def __init__(self, bus, sc=None, key=None, names=("master", "slave")):
+    def __init__(self, bus, sc=None, key=None, names=("master", "slave"), master_stopfile=None):
         self.sc = sc or _scenario()
         dt = self.sc.dt_s
         self.tm, self.ts = InMemoryTransport.pair()
         self.m = Node("master", MasterSide(self.sc.master, self.sc.arch, dt, self.sc.beta), self.sc.node, self.tm,
-                      dt, link_in=self.sc.to_master, seed=3, estop=Estop(bus.end(names[0]), key=key))
+                      dt, link_in=self.sc.to_master, seed=3,
+                      estop=Estop(bus.end(names[0]), key=key, stopfile=master_stopfile))
         self.s = self.new_slave(bus, names[1], key)
         self.rec = {"x_s": [], "x_m": [], "f_felt": [], "safe_m": [], "safe_s": []}
 
@@ -574,6 +575,195 @@ def test_the_local_stop_path_imports_no_zenoh_numpy_msgpack_or_link(sock_dir):
     assert res["both"] and res["sent_ms"] < 1000
 
 
+# ------------------------------------------------------------------------------------------- the stop file
+def _wait_for(cond, timeout_s=5.0):
+    end = time.monotonic() + timeout_s
+    while not cond() and time.monotonic() < end:
+        time.sleep(0.001)
+    return cond()
+
+
+def test_the_stop_file_latches_both_sides_and_only_a_clear_releases_them(sock_dir):
+    """``: > <dir>/<session>.stop`` stops both sides (events with source "file", latency from the file's
+    mtime); removing the file clears nothing; ``teleop estop --clear`` removes it and releases both."""
+    from link.estop import stop_command, stop_file_path
+    from teleop.estop import CLEAR as T_CLEAR, issue, report
+    sides = _Sides(sock_dir)
+    path = stop_file_path("loc1", sock_dir)
+    try:
+        assert stop_command("loc1", sock_dir) == f": > {path}" and not os.path.exists(path)
+        t0 = time.monotonic()
+        subprocess.run(["bash", "-c", stop_command("loc1", sock_dir)], check=True)
+        assert _wait_for(lambda: all(e.latch.active for e in sides.e.values()), 5.0)
+        both_ms = (time.monotonic() - t0) * 1e3
+        os.unlink(path)                                   # not a clear
+        time.sleep(0.05)
+        assert all(e.latch.active for e in sides.e.values())
+        with open(path, "w"):                              # again, while stopped: nothing changes
+            pass
+        r = issue("loc1", T_CLEAR, directory=sock_dir, repeat_s=0.0, wait_s=3.0, zenoh="never")
+        assert not any(e.latch.active for e in sides.e.values()) and not os.path.exists(path)
+        time.sleep(0.05)                                  # the loops' file checks: nothing there any more
+        assert not any(e.latch.active for e in sides.e.values())
+    finally:
+        sides.close()
+    assert r["both"] and r["stop_file"]["removed"], r
+    assert report(r, 3.0)[0] == 0 and "stop file" in report(r, 3.0)[1]
+    for e in sides.e.values():
+        ev = e.summary()
+        assert [(x["kind"], x["source"]) for x in ev["events"]] == [("stop", "file"), ("clear", "command")], ev
+        stop = ev["events"][0]
+        assert stop["sender"].startswith("file:") and 0.0 <= stop["latency_ms"] < 5000.0
+        assert ev["stop_file"]["path"] == path and not ev["stop_file"]["present_at_start"]
+    ids = {e.summary()["events"][0]["event_id"] for e in sides.e.values()}
+    assert len(ids) == 1                                 # one stop: the side that saw it first forwarded it
+    print(f"measured: stop file to both sides latched {both_ms:.1f} ms (bash -c start-up included)")
+
+
+def test_a_clear_that_arrives_while_the_stop_file_is_there_is_refused(sock_dir, monkeypatch):
+    """The file is a level: a clear sent while it exists (here: the tool is kept from removing it, as when
+    the file is written again between the removal and the clear) is refused by both sides, the tool says so
+    and exits 1, and the sides hold a stop newer than that clear."""
+    from link.estop import stop_file_path
+    from teleop import estop as tool
+    sides = _Sides(sock_dir)
+    path = stop_file_path("loc1", sock_dir)
+    try:
+        with open(path, "w"):
+            pass
+        assert _wait_for(lambda: all(e.latch.active for e in sides.e.values()))
+        monkeypatch.setattr(tool, "remove_stop_file", lambda s, d=None: {"path": path, "removed": False,
+                                                                          "warning": None, "error": None})
+        r = tool.issue("loc1", tool.CLEAR, directory=sock_dir, repeat_s=0.0, wait_s=0.5, zenoh="never")
+        time.sleep(0.05)
+        assert all(e.latch.active for e in sides.e.values())
+    finally:
+        sides.close()
+    code, msg = tool.report(r, 0.5)
+    assert code == 1 and not r["both"] and msg.count("refused the clear") == 2, msg
+    for e in sides.e.values():
+        ev = e.summary()
+        kinds = [(x["kind"], x["source"]) for x in ev["events"]]
+        assert ("clear_refused", "file") in kinds and ("clear", "command") not in kinds, kinds
+        assert e.latch.event_id > r["event_id"] and ev["stop_file"]["clears_refused"] >= 1
+
+
+def test_a_clear_refused_on_the_stop_files_host_stops_a_peer_elsewhere_again():
+    """Sides on two hosts: only the master's host has the stop file. A clear given to the slave (over Zenoh)
+    is applied there and forwarded; the master refuses it and sends a newer stop, so both stay stopped.
+    Lockstep nodes, estop over an explicit bus (tool - slave - master)."""
+    import tempfile
+
+    from link.estop import StopFile, stop_file_path
+    d = tempfile.mkdtemp(prefix="tsf-")
+    bus = _Bus([("tool", "slave"), ("slave", "master")])
+    tool = bus.end("tool")
+    p = _Pair(bus, master_stopfile=StopFile("rem1", d))   # the master's host has the directory
+    p.run(0, 3000)
+    assert not p.m.estop and not p.s.estop
+    with open(stop_file_path("rem1", d), "w"):
+        pass
+    p.run(3000, 3100)                                       # 10 ms
+    assert p.m.estop and p.s.estop
+    ev_m, ev_s = (n.estop_latch.events for n in (p.m, p.s))
+    assert ev_m[0]["source"] == "file" and ev_s[0]["source"] == "file" and ev_m[0]["tick"] - 3000 <= 20
+    _issue(tool, CLEAR, time.time_ns())                     # the file is still there
+    p.run(3100, 3200)
+    assert p.m.estop and p.s.estop, (ev_m, ev_s)
+    assert [e["kind"] for e in ev_s] == ["stop", "clear", "stop"] and ev_m[-1]["kind"] == "clear_refused"
+    os.unlink(stop_file_path("rem1", d))
+    _issue(tool, CLEAR, time.time_ns())
+    p.run(3200, 3300)
+    assert not p.m.estop and not p.s.estop
+    os.rmdir(d)
+
+
+def test_a_stop_file_left_from_an_earlier_run_starts_the_side_stopped_and_says_so(sock_dir):
+    """The stale-file rule: a side that starts while its session's stop file exists starts stopped (its first
+    poll), with a warning naming the file, its age and the clear, and ``present_at_start`` in its summary."""
+    from link.estop import stop_file_path
+    os.makedirs(sock_dir, mode=0o700)
+    path = stop_file_path("loc1", sock_dir)
+    with open(path, "w"):
+        pass
+    old = time.time() - 3 * 3600
+    os.utime(path, (old, old))
+    e = open_side_estop("loc1", "slave", None, None, directory=sock_dir)
+    try:
+        assert len(e.warnings) == 1 and path in e.warnings[0], e.warnings
+        assert "starts STOPPED" in e.warnings[0] and "3.0 h ago" in e.warnings[0] and "--clear" in e.warnings[0]
+        assert e.poll(0) and e.latch.active
+        ev = e.summary()
+        assert ev["stop_file"]["present_at_start"] and ev["events"][0]["tick"] == 0
+        assert ev["events"][0]["source"] == "file" and ev["events"][0]["latency_ms"] is None   # hours: no figure
+        for k in range(1, 200):                           # stays stopped; the file is not touched
+            assert e.poll(k)
+        assert os.path.exists(path)
+    finally:
+        e.close()
+    assert os.path.exists(path)                           # a side's end never removes the stop file
+
+
+def test_a_bad_stop_file_path_gives_a_clear_warning_or_error_and_never_breaks_the_poll(sock_dir, tmp_path, capsys):
+    """A directory at the stop path counts as a stop (with a warning); the clear refuses it with one line and
+    exit 1 until it is removed; another user's file is ignored and counted; a directory that cannot be used
+    is a warning and the side polls the rest."""
+    from link.estop import stop_file_path
+    from teleop.estop import main
+    os.makedirs(sock_dir, mode=0o700)
+    path = stop_file_path("loc1", sock_dir)
+    os.mkdir(path)
+    e = open_side_estop("loc1", "slave", None, None, directory=sock_dir)
+    try:
+        assert any("is a directory" in w and f"rmdir {path}" in w for w in e.warnings), e.warnings
+        assert e.poll(0)
+    finally:
+        e.close()
+    capsys.readouterr()
+    assert main(["--clear", "--session", "loc1", "--local-dir", sock_dir, "--wait-s", "0.2", "--repeat-s", "0"]) == 1
+    err = capsys.readouterr().err
+    assert err.strip().count("\n") == 0 and "clear NOT sent" in err and "is a directory" in err, err
+    os.rmdir(path)
+    if os.geteuid() == 0:                                 # another user's file (chown needs root)
+        with open(path, "w"):
+            pass
+        os.chown(path, 54321, 54321)
+        e = open_side_estop("loc1", "slave", None, None, directory=sock_dir)
+        try:
+            assert any("belongs to uid 54321" in w for w in e.warnings), e.warnings
+            assert not any(e.poll(k) for k in range(20))
+            assert e.summary()["stop_file"]["foreign_ignored"] >= 1
+        finally:
+            e.close()
+        os.unlink(path)
+    not_dir = tmp_path / "plain"
+    not_dir.write_text("")
+    e = open_side_estop("loc1", "slave", None, None, directory=str(not_dir))
+    assert e.local is None and e.stopfile is None
+    assert any("no emergency-stop file" in w for w in e.warnings), e.warnings
+    assert not any(e.poll(k) for k in range(20))
+
+
+def test_the_stop_file_check_is_cheap_and_every_fourth_poll(sock_dir):
+    """Its cost, measured: one faccessat per check (~1-3 us here), on every 4th poll (2 ms at 0.5 ms)."""
+    from link.estop import FILE_EVERY_POLLS, StopFile
+    sf = StopFile("loc1", sock_dir)
+    n = 20000
+    t0 = time.perf_counter()
+    for _ in range(n):
+        sf.present()
+    check_us = (time.perf_counter() - t0) / n * 1e6
+    e = open_side_estop("loc1", "slave", None, None, directory=sock_dir)
+    try:
+        for k in range(400):
+            e.poll(k)
+        assert e.stopfile.checks == 400 // FILE_EVERY_POLLS == 100
+    finally:
+        e.close()
+    print(f"stop file check (absent): {check_us:.2f} us, every {FILE_EVERY_POLLS} polls")
+    assert check_us < 25.0
+
+
 # ---------------------------------------------------------------------------------------- real processes
 def _uses_local_path() -> bool:
     """link/process.py builds the side's Estop with open_side_estop (its local socket, its acknowledgements)."""
@@ -642,6 +832,84 @@ def test_teleop_estop_stops_and_clears_both_real_processes(tmp_path):
             faded = during & (tick > stop["tick"] + 1500)
             assert np.abs(rec["force/true"][faded]).max() < 0.01
     print(f"measured: estop latency (stop, clear) ms: {lat}; tool: {r1.stdout.strip()}")
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(not _uses_local_path(), reason=NOT_WIRED)
+def test_the_stop_file_stops_both_real_processes_and_clear_releases_them(tmp_path):
+    """Real sides: a stop file left there before they start makes both start stopped (said in each log);
+    'teleop estop --clear' removes it and releases them; ': > FILE' typed into an already running bash then
+    stops both within a generous bound (goal 50 ms under load: bench/estop.py), and a clear releases them."""
+    import tempfile
+
+    from link.estop import stop_file_path
+    sock_dir = tempfile.mkdtemp(prefix="tsf-")
+    env = dict(ph.child_env(tmp_path), TELEOP_ESTOP_DIR=sock_dir)
+    procs = ph.Procs(env)
+    session = "f" + uuid.uuid4().hex[:10]
+    path = stop_file_path(session, sock_dir)
+    with open(path, "w"):                                  # left from an earlier run
+        pass
+    ep = f"tcp/127.0.0.1:{ph.free_port()}"
+    start_at = time.monotonic() + 3.5
+    clear = [sys.executable, "-m", "teleop.estop", "--clear", "--session", session, "--json", "--repeat-s", "0",
+             "--wait-s", "10"]
+    shell = None
+    try:
+        s = procs.start_side("slave", tmp_path / "slave", session, listen=ep, start_at=start_at, duration_s=300)
+        m = procs.start_side("master", tmp_path / "master", session, connect=ep, start_at=start_at, duration_s=300)
+        shell = subprocess.Popen(["bash", "--norc", "--noprofile"], stdin=subprocess.PIPE, text=True, env=env)
+        t_wait = time.monotonic()
+        while time.monotonic() < start_at + 1.0 or (
+                {r for r, _, _ in find_local_sides(session, sock_dir)} != {"master", "slave"}
+                and time.monotonic() - t_wait < 120):
+            time.sleep(0.05)
+        r1 = subprocess.run(clear, env=env, capture_output=True, text=True, timeout=60, cwd=ph.ROOT)
+        time.sleep(1.5)
+        t_file = time.monotonic()
+        shell.stdin.write(f": > {path}\n")                # the user's open terminal: a builtin, no process
+        shell.stdin.flush()
+        time.sleep(1.0)
+        r2 = subprocess.run(clear, env=env, capture_output=True, text=True, timeout=60, cwd=ph.ROOT)
+        time.sleep(2.0)
+        for p in (m, s):
+            assert p.poll() is None, "a side ended before the test interrupted it"
+            p.send_signal(signal.SIGINT)
+        for p, out in ((s, tmp_path / "slave"), (m, tmp_path / "master")):
+            assert ph.Procs.wait(p, 60) == 0, ph.log_text(out)
+    finally:
+        if shell is not None:
+            shell.stdin.close()
+            shell.wait(timeout=10)
+        procs.cleanup()
+        import shutil
+        shutil.rmtree(sock_dir, ignore_errors=True)
+    for r in (r1, r2):
+        res = json.loads(r.stdout.strip().splitlines()[-1])
+        assert r.returncode == 0 and res["both"] and res["stop_file"]["removed"], r.stdout + r.stderr
+    applied = {}
+    for role in ("master", "slave"):
+        assert "starts STOPPED" in ph.log_text(tmp_path / role) and path in ph.log_text(tmp_path / role)
+        summ = ph.read_summary(tmp_path / role)
+        ev = summ["estop"]["events"]
+        assert [(e["kind"], e["source"]) for e in ev] == [("stop", "file"), ("clear", "command"),
+                                                          ("stop", "file"), ("clear", "command")], ev
+        assert summ["estop"]["stop_file"]["present_at_start"]
+        first = summ.get("start", {}).get("first_tick") or 0
+        assert ev[0]["tick"] <= first + 20                  # stopped from its first poll
+        period_ns = int(round(DT * 1e9))
+        start_s = -(-int(start_at * 1e9) // period_ns) * period_ns * 1e-9 + (0.5 * DT if role == "slave" else 0.0)
+        applied[role] = (start_s + ev[2]["tick"] * DT - t_file) * 1e3
+        assert ev[2]["latency_ms"] is not None and ev[2]["latency_ms"] < 1000.0
+        rec = ph.read_records(tmp_path / role)
+        tick, safe = rec["tick"], rec["link/safe"]
+        for a, b in ((ev[0]["tick"], ev[1]["tick"]), (ev[2]["tick"], ev[3]["tick"])):
+            during = (tick > a) & (tick < b)
+            assert during.sum() > 0.5 * (b - a) and safe[during].all()
+        after = (tick > ev[1]["tick"] + 2000) & (tick < ev[2]["tick"])
+        assert after.any() and safe[after].mean() < 0.5    # released in between
+    print(f"measured: stop file written by a running bash -> applied, ms: {applied}")
+    assert 0.0 <= min(applied.values()) and max(applied.values()) < 1000.0   # generous: goal 50 ms under load
 
 
 # --------------------------------------------------------------------------------------------- under load
