@@ -102,6 +102,9 @@ def run_demo(out: Path | None = None, scenario: str | None = None, overrides=(),
         sec = f" --secure {secure}" if secure else ""
         print(f"demo: emergency stop from another terminal: teleop estop --session {session} --connect {endpoint}"
               f"{sec}   (clear: add --clear)", flush=True)
+        from link.estop import stop_command     # a shell builtin: no process to start on a loaded machine
+        print(f"demo: instant stop from any open shell (no process start): {stop_command(session)}   (clear: "
+              f"teleop estop --clear --session {session}{sec}, which removes that file)", flush=True)
     keys = KeyControl.open(session, endpoint, secure, ready_at=ready_at, quiet=quiet)
     interrupted: list = []
     try:
