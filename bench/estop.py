@@ -46,6 +46,16 @@ Cases (``names()``):
     both sides in a network namespace of their own (as containers: their own loopback, unreachable from the
     host's), sharing only the socket directory with the host (a volume); ``chrt -f 90 python -m teleop.estop``
     from the host.
+``file_shell``
+    the stop file from the user's open terminal: an interactive ``bash`` at SCHED_OTHER on a pseudo-terminal
+    (its controlling terminal, started before the load, as a shell a user left open), into which the harness
+    types ``: > <dir>/<session>.stop`` and Enter, as a terminal would (shell builtins: no process start). The
+    sides' loops check the file every 2 ms (:class:`link.estop.StopFile`). Counted from the write into the
+    terminal; the stops only (each is cleared, not measured, by ``teleop.estop.issue`` from a FIFO 90 thread
+    here, which removes the file, once the file is there).
+``file_bash_c``
+    the same file from a new ``bash -c ': > FILE'`` spawned at SCHED_OTHER (a one-shot from an ordinary
+    shell: one fork/exec of a small program), counted from the spawn.
 
 ``python -m bench.estop [--case NAME ...] [--tries N] [--root DIR] [--old-commit C] [--json FILE]``;
 ``--root`` runs the sides and tools from another tree (e.g. a copy with a patched link/process.py). The
@@ -69,11 +79,13 @@ ROOT = Path(__file__).resolve().parents[1]
 OLD_COMMIT = "325801d"
 """The commit before the local stop path (its e-stop is the one issue 9 measured)."""
 CASES = ("old", "zenoh", "cli", "local", "local_chrt", "shell90", "shell79", "script90", "script79", "keys",
-         "console", "console_zenoh", "compose")
-DEFAULT_CASES = ("old", "zenoh", "cli", "local", "shell90", "script90", "script79", "keys", "console", "compose")
+         "console", "console_zenoh", "compose", "file_shell", "file_bash_c")
+DEFAULT_CASES = ("old", "zenoh", "cli", "local", "shell90", "script90", "script79", "keys", "console", "compose",
+                 "file_shell", "file_bash_c")
+FILE_CASES = ("file_shell", "file_bash_c")
 GOAL_MS = 50.0
 #: the cases the goal is for (the others show what the goal is measured against)
-GOAL_CASES = ("script90", "keys", "console", "compose")
+GOAL_CASES = ("script90", "keys", "console", "compose", "file_shell")
 LOAD_FACTOR = 3.0
 GAP_S = 0.4
 DT = 1e-4
@@ -248,6 +260,74 @@ def keys_driver(session: str, endpoint: str) -> int:
     return 0
 
 
+# --------------------------------------------------------------------------------------- an open terminal
+class _Shell:
+    """An interactive bash at SCHED_OTHER whose controlling terminal is a pseudo-terminal (a user's open
+    terminal); :meth:`type` writes a line into it as a terminal would. A thread drains what it echoes."""
+
+    def __init__(self, env: dict):
+        import fcntl
+        import pty
+        import termios
+        import threading
+        self.mfd, sfd = pty.openpty()
+
+        def ctty():                                        # in the child: own session, the pty as its terminal
+            os.setsid()
+            fcntl.ioctl(0, termios.TIOCSCTTY, 0)
+
+        env = dict(env, PS1="$ ", HISTFILE="/dev/null", TERM="dumb", INPUTRC="/dev/null")
+        self.p = subprocess.Popen(["bash", "--norc", "--noprofile", "-i"], stdin=sfd, stdout=sfd, stderr=sfd,
+                                  env=env, preexec_fn=ctty, close_fds=True)
+        os.close(sfd)
+        self.out = bytearray()
+        self._t = threading.Thread(target=self._drain, daemon=True)
+        self._t.start()
+
+    def _drain(self) -> None:
+        while True:
+            try:
+                b = os.read(self.mfd, 4096)
+            except OSError:
+                return
+            if not b:
+                return
+            self.out += b[-4096:]
+            del self.out[:-8192]
+
+    def type(self, line: str) -> float:
+        t0 = time.monotonic()
+        os.write(self.mfd, line.encode() + b"\r")           # Enter, as a terminal sends it
+        return t0
+
+    def close(self) -> None:
+        try:
+            os.write(self.mfd, b"exit\r")
+            self.p.wait(timeout=10)
+        except Exception:
+            self.p.kill()
+            self.p.wait()
+        os.close(self.mfd)
+
+
+def _clear_at_fifo(session: str, sock_dir: Path) -> dict:
+    """The clear between two file stops (not measured): teleop.estop.issue from a thread at SCHED_FIFO 90
+    (it removes the stop file, then sends the clear to both sides' sockets)."""
+    import threading
+
+    from teleop.estop import CLEAR, issue, raise_priority
+    box = {}
+
+    def go():
+        raise_priority()
+        box["r"] = issue(session, CLEAR, directory=str(sock_dir), repeat_s=0.0, wait_s=5.0, zenoh="never")
+
+    t = threading.Thread(target=go)
+    t.start()
+    t.join()
+    return box["r"]
+
+
 # -------------------------------------------------------------------------------------------------- netns
 def _netns(tag: str):
     name = f"tes{tag}"
@@ -294,8 +374,12 @@ def measure(case: str, tries: int, root: Path | None = None, old_commit: str = O
     procs = {}
     logs = []
     records: list[dict] = []
+    clears: list[dict] = []
+    from teleop.estop import stop_file_path
+    stop_path = Path(stop_file_path(session, str(sock_dir)))
     load = None
     keys = None
+    shell = None
     try:
         for role in ("slave", "master"):
             out = tmp / role
@@ -317,6 +401,8 @@ def measure(case: str, tries: int, root: Path | None = None, old_commit: str = O
                                     env=dict(env, PYTHONPATH=f"{root}{os.pathsep}{ROOT}"))
             os.close(sfd)
             json.loads(keys.stdout.readline())
+        if case == "file_shell":
+            shell = _Shell(env)
         # both sides running: their sockets exist (this code) or, for the old code, a generous while; a side
         # that starts after start_at (a slow start-up under the others' load) joins the grid late
         t_wait = time.monotonic()
@@ -340,6 +426,29 @@ def measure(case: str, tries: int, root: Path | None = None, old_commit: str = O
                         raise RuntimeError(f"the {role} ended (exit {p.returncode}): "
                                            f"{(tmp / role / 'process.log').read_text()[-2000:]}")
                 rec = {"try": i, "command": "clear" if clear else "stop"}
+                if case in FILE_CASES:
+                    if clear:                                   # not measured: once the file is there
+                        t_wait = time.monotonic()
+                        while not os.path.lexists(stop_path) and time.monotonic() - t_wait < 60:
+                            time.sleep(0.005)
+                        rec_clear = _clear_at_fifo(session, sock_dir)
+                        clears.append({"try": i, "both": rec_clear["both"],
+                                       "removed": (rec_clear.get("stop_file") or {}).get("removed"),
+                                       "file_waited_ms": (time.monotonic() - t_wait) * 1e3})
+                        time.sleep(GAP_S)
+                        continue
+                    cmd = f": > {stop_path}"
+                    if shell is not None:
+                        t0 = shell.type(cmd)
+                        t1 = t0
+                        rc = 0
+                    else:
+                        rc, out, t0, t1 = _spawn(None, ["bash", "-c", cmd], timeout_s, env=env)
+                    rec.update(t_spawn=t0, wall_ms=(t1 - t0) * 1e3, rc=rc, event_id=None, both=None,
+                               file=True)
+                    records.append(rec)
+                    time.sleep(GAP_S)
+                    continue
                 if keys is not None:
                     t0 = time.monotonic()
                     os.write(mfd, b"c" if clear else b"e")      # the key press, into the terminal
@@ -361,6 +470,8 @@ def measure(case: str, tries: int, root: Path | None = None, old_commit: str = O
     finally:
         if load is not None:
             load.stop()
+        if shell is not None:
+            shell.close()
         if keys is not None:
             try:
                 os.write(mfd, b"\x04")                   # Ctrl-D: the reader ends, then the process
@@ -383,6 +494,9 @@ def measure(case: str, tries: int, root: Path | None = None, old_commit: str = O
             summaries[role] = None
     _attach(records, summaries, start_at)
     row = _row(case, records, summaries, load_info, tries)
+    if case in FILE_CASES:
+        row["clears"] = {"n": len(clears), "both": sum(1 for c in clears if c["both"]),
+                         "file_removed": sum(1 for c in clears if c["removed"])}
     if keep:
         row["tmp"] = str(tmp)
     else:
@@ -404,8 +518,13 @@ def _attach(records: list[dict], summaries: dict, start_at: float) -> None:
         phase = 0.0 if role == "master" else 0.5 * DT
         for j, rec in enumerate(records):
             t_next = records[j + 1]["t_spawn"] if j + 1 < len(records) else math.inf
-            ev = next((e for e in events if e["event_id"] == rec.get("event_id") and e["source"] == "command"), None)
-            if ev is None:
+            if rec.get("file"):          # a stop file: the first file stop of this side after the write
+                ev = next((e for e in events if e["kind"] == "stop" and e["source"] == "file"
+                           and rec["t_spawn"] - 0.005 <= start_ns * 1e-9 + e["tick"] * DT + phase < t_next), None)
+            else:
+                ev = next((e for e in events if e["event_id"] == rec.get("event_id") and e["source"] == "command"),
+                          None)
+            if ev is None and not rec.get("file"):
                 ev = next((e for e in events if e["kind"] == rec["command"] and e["source"] == "peer"
                            and rec["t_spawn"] <= start_ns * 1e-9 + e["tick"] * DT + phase < t_next), None)
             if ev is None:
@@ -440,7 +559,8 @@ def _row(case: str, records: list[dict], summaries: dict, load_info: dict, tries
     row = {
         "name": case, "commands": n, "tries": tries,
         "both_applied_within_goal": within, "goal_ms": GOAL_MS,
-        "both_applied_ms_p50": _q(both_applied, 0.5), "both_applied_ms_max": _q(both_applied, 1.0),
+        "both_applied_ms_p50": _q(both_applied, 0.5), "both_applied_ms_p99": _q(both_applied, 0.99),
+        "both_applied_ms_max": _q(both_applied, 1.0),
         "never_applied": sum(1 for v in both_applied if v is None),
         "both_acked": sum(1 for r in records if r.get("both")),
         "acked_ms_p50": _q(acked, 0.5), "acked_ms_max": _q(acked, 1.0),
@@ -469,14 +589,15 @@ def _f(v, fmt="{:.1f}"):
 
 
 def format_table(rows) -> str:
-    head = (f"{'case':12s} {'cmds':>4s} {'both<=50ms':>10s} {'applied p50/max ms':>20s} {'acked p50/max ms':>18s} "
-            f"{'side lat p50/max':>17s} {'wall p50/max ms':>17s} {'miss m/s %':>11s}")
+    head = (f"{'case':12s} {'cmds':>4s} {'both<=50ms':>10s} {'applied p50/p99/max ms':>26s} "
+            f"{'acked p50/max ms':>18s} {'side lat p50/max':>17s} {'wall p50/max ms':>17s} {'miss m/s %':>11s}")
     lines = [head]
     for r in rows:
         dm = r.get("deadline_miss") or {}
         lines.append(
             f"{r['name']:12s} {r['commands']:4d} {r['both_applied_within_goal']:>4d}/{r['commands']:<5d} "
-            f"{_f(r['both_applied_ms_p50']):>9s}/{_f(r['both_applied_ms_max']):<10s} "
+            f"{_f(r['both_applied_ms_p50']):>9s}/{_f(r.get('both_applied_ms_p99')):>7s}/"
+            f"{_f(r['both_applied_ms_max']):<8s} "
             f"{_f(r['acked_ms_p50']):>8s}/{_f(r['acked_ms_max']):<9s} "
             f"{_f(r['side_latency_ms_p50'], '{:.2f}'):>8s}/{_f(r['side_latency_ms_max'], '{:.2f}'):<8s} "
             f"{_f(r['tool_wall_ms_p50'], '{:.0f}'):>8s}/{_f(r['tool_wall_ms_max'], '{:.0f}'):<8s} "
