@@ -34,6 +34,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
 import random
 import sys
 import threading
@@ -44,6 +45,9 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[2]
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
+
+#: prepared frames per kind (cycled while no live stream is seen)
+POOL = 64
 
 KINDS = {
     "random": ("decoder", None), "truncated": ("decoder", ("too_short", "malformed")),
@@ -138,6 +142,13 @@ def frame_of(kind: str, rng: random.Random, cap: Capture, old_epoch: int | None 
     raise ValueError(kind)
 
 
+def _matched(pub) -> bool:
+    try:
+        return bool(pub.matching_status.matching)
+    except Exception:
+        return False
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="garbage.py", description=__doc__.split("\n")[0])
     ap.add_argument("--connect", required=True, help="Zenoh endpoint, e.g. the slave's listen endpoint")
@@ -159,23 +170,44 @@ def main(argv=None) -> int:
 
     rng = random.Random(a.seed)
     cap = Capture()
+    # frames prepared before the run (what does not depend on the live stream): generating one costs ~45 us of
+    # Python, which a loaded 2-core CI host did not give this process 1000 times a second (1943 of 5000 sent)
+    pool = {k: [f for f in (frame_of(k, rng, cap, a.old_epoch) for _ in range(POOL)) if f is not None]
+            for k in KINDS if k != "stale"}
     conf, _ = build_zenoh_config(ZenohEndpointConfig(connect=(a.connect,)))
     session = zenoh.open(conf)
     sub = session.declare_subscriber(a.key, lambda s: cap.on_frame(s.payload.to_bytes()))
-    pub = session.declare_publisher(a.key, congestion_control=zenoh.CongestionControl.DROP)
+    # BLOCK, not the sides' DROP: every frame this process counts as sent must reach the victim, so the test can
+    # hold the victim's reject counters against it (with DROP a starved Zenoh tx thread drops them uncounted).
+    try:        # to other sessions only: its own subscriber (the capture) must not count as the victim matching
+        pub = session.declare_publisher(a.key, congestion_control=zenoh.CongestionControl.BLOCK,
+                                        allowed_destination=zenoh.Locality.REMOTE)
+    except TypeError:
+        pub = session.declare_publisher(a.key, congestion_control=zenoh.CongestionControl.BLOCK)
     sent = dict.fromkeys(KINDS, 0)
     kinds = list(KINDS)
     period = 1.0 / a.rate_hz
     try:
         t0 = a.start_at if a.start_at is not None else time.monotonic() + 0.5
+        t_end = t0 + a.duration_s
+        # Zenoh routes nothing before the victim's subscriber is known here: wait for it (on a loaded machine
+        # the connection took longer than a fixed wait, and the frames sent meanwhile went nowhere, uncounted)
+        t_wait = time.monotonic()
+        while not _matched(pub) and time.monotonic() < max(t0, t_wait + 30.0):
+            time.sleep(0.005)
+        matched, matched_after_s = _matched(pub), time.monotonic() - t_wait
         while time.monotonic() < t0:
             time.sleep(min(0.01, max(0.0, t0 - time.monotonic())))
-        t_end = t0 + a.duration_s
-        nxt, i = t0, 0
+        nxt = max(t0, time.monotonic())
+        i = 0
         while time.monotonic() < t_end:
             kind = kinds[i % len(kinds)]
             i += 1
-            f = frame_of(kind, rng, cap, a.old_epoch)
+            if cap.count == 0 and kind in pool:     # nothing live seen: a prepared frame (same content)
+                frames = pool[kind]
+                f = frames[(i // len(kinds)) % len(frames)] if frames else None
+            else:
+                f = frame_of(kind, rng, cap, a.old_epoch)
             if f is not None:
                 cap.sent(f)
                 pub.put(f)
@@ -188,7 +220,7 @@ def main(argv=None) -> int:
         sub.undeclare()
         pub.undeclare()
         session.close()
-    print(json.dumps({"sent": sent, "total": sum(sent.values()), "captured": cap.count}), flush=True)
+    print(json.dumps({"sent": sent, "total": sum(sent.values()), "captured": cap.count, "matched": matched, "matched_after_s": round(matched_after_s, 3)}), flush=True)
     return 0
 
 

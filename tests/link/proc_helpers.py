@@ -217,6 +217,19 @@ def garbage_frames(rng: random.Random, epoch: int = 12345) -> list[tuple[str, by
     return frames
 
 
+def _wait_matched(pub, timeout_s: float) -> bool:
+    """Wait until some subscriber matches the publisher's key (the victim's); False on timeout."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        try:
+            if pub.matching_status.matching:
+                return True
+        except Exception:
+            return False
+        time.sleep(0.005)
+    return False
+
+
 def _garbage_main(argv: list[str]) -> int:
     """``garbage --connect EP --key KEY --rate-hz R --duration-s D``: publish invalid frames on KEY."""
     import argparse
@@ -230,26 +243,50 @@ def _garbage_main(argv: list[str]) -> int:
     ap.add_argument("--rate-hz", type=float, default=1000.0)
     ap.add_argument("--duration-s", type=float, default=3.0)
     ap.add_argument("--seed", type=int, default=7)
+    ap.add_argument("--end-by", type=float, default=None,
+                    help="CLOCK_MONOTONIC time after which nothing is sent (the victim's end of run)")
     a = ap.parse_args(argv)
     rng = random.Random(a.seed)
-    tr = ZenohTransport(ZenohEndpointConfig(connect=(a.connect,)), a.key, a.key + "/unused")
+    # the same as tests/link/garbage.py: a BLOCK publisher that starts once the victim's subscriber is known, so
+    # every frame counted as sent reaches the victim (a loaded 2-core CI host delivered 445 of 4005 frames
+    # with a DROP publisher after a fixed 0.5 s connect wait), and frames prepared up front (cheap to send)
+    rounds = [garbage_frames(rng) for _ in range(32)]
+    import zenoh
+
+    from link.transport import ZenohEndpointConfig, build_zenoh_config
+
+    conf, _ = build_zenoh_config(ZenohEndpointConfig(connect=(a.connect,)))
+    session = zenoh.open(conf)
+    pub = session.declare_publisher(a.key, congestion_control=zenoh.CongestionControl.BLOCK)
     sent: dict[str, int] = {}
     period = 1.0 / a.rate_hz
     try:
-        time.sleep(0.5)                       # let the session connect
+        # send only once the victim's subscriber is known here: Zenoh routes nothing before (a fixed 0.5 s
+        # connect wait was too short on a loaded machine, and 90 % of the frames went nowhere, uncounted)
+        t_wait = time.monotonic()
+        matched = _wait_matched(pub, 30.0 if a.end_by is None else max(0.0, a.end_by - time.monotonic()))
+        matched_after_s = time.monotonic() - t_wait
         t_end = time.monotonic() + a.duration_s
+        if a.end_by is not None:
+            t_end = min(t_end, a.end_by)
         nxt = time.monotonic()
+        r = 0
         while time.monotonic() < t_end:
-            for kind, f in garbage_frames(rng):
-                tr.publish(f)
+            r += 1
+            for kind, f in rounds[r % len(rounds)]:
+                if time.monotonic() >= t_end:
+                    break
+                pub.put(f)
                 sent[kind] = sent.get(kind, 0) + 1
                 nxt += period
                 delay = nxt - time.monotonic()
                 if delay > 0:
                     time.sleep(delay)
     finally:
-        tr.close()
-    print(json.dumps({"sent": sent, "total": sum(sent.values())}), flush=True)
+        pub.undeclare()
+        session.close()
+    print(json.dumps({"sent": sent, "total": sum(sent.values()), "matched": matched,
+                      "matched_after_s": round(matched_after_s, 3)}), flush=True)
     return 0
 
 

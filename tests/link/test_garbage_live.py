@@ -104,7 +104,8 @@ def test_garbage_on_the_slaves_input_key_is_rejected_and_the_slave_keeps_control
         record_property(k, v)
     print("measured: " + ", ".join(f"{k}={v}" for k, v in figures.items()))
 
-    # the publisher ran at ~1 kHz for 5 s and had the real stream to replay
+    # the publisher saw the slave's subscriber, ran at ~1 kHz for 5 s and had the real stream to replay
+    assert sent["matched"], sent
     assert sent["total"] >= 0.6 * G_RATE_HZ * G_LEN_S, sent
     assert sent["sent"]["old_session"] >= 0.6 * G_RATE_HZ * G_LEN_S / len(sent["sent"]), sent
     # every kind was rejected and counted by its reason (1 % inline loss and Zenoh's DROP lose a few)

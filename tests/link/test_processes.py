@@ -168,7 +168,8 @@ def test_garbage_on_the_masters_key_is_rejected_and_counted(procs, tmp_path, rec
     g_out = tmp_path / "garbage"
     g_out.mkdir()
     g = procs.start([sys.executable, str(Path(ph.__file__)), "garbage", "--connect", ep, "--key", key,
-                     "--rate-hz", "1000", "--duration-s", str(g_len)], log=g_out / "process.log")
+                     "--rate-hz", "1000", "--duration-s", str(g_len), "--end-by", repr(start_at + duration - 1.0)],
+                    log=g_out / "process.log")
     assert ph.Procs.wait(g, g_len + 30) == 0, ph.log_text(g_out)
     _check_exit(s, tmp_path / "slave", duration + 40)
     _check_exit(m, tmp_path / "master", 20)
@@ -179,6 +180,8 @@ def test_garbage_on_the_masters_key_is_rejected_and_counted(procs, tmp_path, rec
     _report(record_property, garbage_sent=g_sent["total"], slave_rejected=ss["messages_rejected"],
             rejected_by_reason=json.dumps(reasons, sort_keys=True), slave_received=ss["messages_received"],
             master_rejected=ms["messages_rejected"], slave_deadline_miss=round(ss["deadline_miss_ratio"], 3))
+    assert g_sent["matched"], g_sent                                   # the publisher saw the slave's subscriber
+    assert g_sent["total"] > 1000, g_sent
     assert ss["messages_rejected"] > 0.3 * g_sent["total"]          # Zenoh (DROP) and 1 % inline loss drop some
     assert ss["messages_rejected"] <= g_sent["total"]
     assert len(reasons) >= 6, reasons
