@@ -54,10 +54,12 @@ from __future__ import annotations
 
 import dataclasses
 import operator
-from collections import deque
 from typing import Any, Iterable
 
+import numpy as np
+
 from common.params import ConfigError, Params, param
+from link import kernels as K
 
 __all__ = ["Receiver", "ReceiverParams"]
 
@@ -84,6 +86,8 @@ class ReceiverParams(Params):
 
 
 _NOT_INT = object()
+_I64_MIN, _I64_MAX = -(1 << 63), (1 << 63) - 1
+_SEQ_MAX = 1 << 61     # sequence numbers whose differences (gaps) int64 holds; beyond: object arrays
 
 
 def _as_int(v: Any) -> Any:
@@ -106,32 +110,48 @@ class Receiver:
     and ``gaps`` (sequence numbers not received). Every offered message lands in exactly one of ``accepted``,
     ``stale``, ``duplicate``, ``invalid``, ``wrong_sender`` and ``stale_epoch``. :attr:`peer` is the sender
     id kept (``None`` before the first message unless ``ReceiverParams.sender`` is set).
+
+    The rules are the compiled kernel :func:`link.kernels.rx_offer` over the state arrays ``state``, ``seen``
+    and ``retired`` (layout in :mod:`link.kernels`); this class checks a message's types, compares its sender,
+    and holds the accepted object. Integers beyond int64 (never on the wire) switch the state to object arrays
+    and run the same kernel uncompiled, so Python's unbounded integers keep their exact meaning.
     """
 
-    __slots__ = ("params", "_increasing", "_window_mask", "_seen", "_floor", "latest", "epoch", "newest_seq",
-                 "latest_sent_tick", "peer", "_retired", "accepted", "stale", "duplicate", "invalid",
-                 "wrong_sender", "stale_epoch", "epoch_changes", "gaps")
+    __slots__ = ("params", "state", "seen", "retired", "latest", "peer", "_offer", "_big")
 
     def __init__(self, params: ReceiverParams | None = None) -> None:
         self.params = ReceiverParams() if params is None else params
         if not isinstance(self.params, ReceiverParams):
             raise TypeError(f"Receiver: expected ReceiverParams, got {type(self.params).__name__}")
-        self._window_mask = (1 << self.params.seq_window) - 1
-        self._increasing = self.params.epoch_rule == "increases"
         self.reset()
 
     def reset(self) -> None:
         """Forget the held message, the session and all counters."""
+        p = self.params
+        self.state, self.seen, self.retired = K.rx_new(p.seq_window, p.retired_epochs_kept,
+                                                       p.epoch_rule == "increases", bool(p.sender))
+        self._offer = K.rx_offer
+        self._big = False
         self.latest: Any = None
-        self.epoch: int | None = None
-        self.newest_seq: int | None = None
-        self.latest_sent_tick: int | None = None
-        self.peer: str | None = self.params.sender or None
-        self._seen = 0  # bit i set: sequence number newest_seq - i received
-        self._floor = 0  # first sequence number of the current session (nothing below it is a gap)
-        self._retired: deque[int] = deque(maxlen=self.params.retired_epochs_kept)
-        self.accepted = self.stale = self.duplicate = self.invalid = self.wrong_sender = 0
-        self.stale_epoch = self.epoch_changes = self.gaps = 0
+        self.peer: str | None = p.sender or None
+
+    def _to_object(self) -> None:
+        """From now until :meth:`reset`: state in object arrays, the kernel run uncompiled (exact big ints)."""
+        self.state = np.array([int(v) for v in self.state], dtype=object)
+        self.seen = np.array([int(v) for v in self.seen], dtype=object)
+        self.retired = np.array([int(v) for v in self.retired], dtype=object)
+        self._offer = getattr(K.rx_offer, "py_func", K.rx_offer)
+        self._big = True
+
+    @property
+    def _window_mask(self) -> int:
+        """The remembered window as a bit mask (``2**len(seen) - 1``); setting it resizes the ring (tests)."""
+        return (1 << len(self.seen)) - 1
+
+    @_window_mask.setter
+    def _window_mask(self, mask: int) -> None:
+        n = max(1, int(mask).bit_length())
+        self.seen = np.array([i + 1 for i in range(n)], dtype=self.seen.dtype)
 
     # ---- input -------------------------------------------------------------------------------------------
 
@@ -143,56 +163,21 @@ class Receiver:
             epoch = _as_int(getattr(msg, "epoch", 0))
             sender = getattr(msg, "sender", None)
         except Exception:
-            self.invalid += 1
+            self.state[K.RX_INVALID] += 1
             return False
         if (seq is _NOT_INT or sent is _NOT_INT or epoch is _NOT_INT
                 or (sender is not None and type(sender) is not str)):
-            self.invalid += 1
+            self.state[K.RX_INVALID] += 1
             return False
-        newest = self.newest_seq
-        if sender != self.peer and (newest is not None or self.params.sender):
-            self.wrong_sender += 1
+        if not self._big and not (-_SEQ_MAX <= seq <= _SEQ_MAX and _I64_MIN <= sent <= _I64_MAX
+                                  and _I64_MIN <= epoch <= _I64_MAX):
+            self._to_object()
+        first = self.state[K.RX_HAS] == 0
+        if not self._offer(self.state, self.seen, self.retired, epoch, seq, sent, sender == self.peer):
             return False
-        if newest is None:
-            self.peer = sender
-            self.epoch = epoch
-            self._floor = seq
-            return self._take(msg, seq, sent, 1)
-        if epoch != self.epoch:
-            if epoch in self._retired or (self._increasing and epoch < self.epoch):
-                self.stale_epoch += 1
-                return False
-            self._retired.append(self.epoch)  # type: ignore[arg-type]
-            self.epoch = epoch
-            self.epoch_changes += 1
-            self._floor = seq
-            return self._take(msg, seq, sent, 1)
-        if seq > newest:
-            shift = seq - newest
-            self.gaps += shift - 1
-            if shift >= self.params.seq_window:
-                seen = 1
-            else:
-                seen = ((self._seen << shift) | 1) & self._window_mask
-            return self._take(msg, seq, sent, seen)
-        back = newest - seq
-        if back < self.params.seq_window:
-            bit = 1 << back
-            if self._seen & bit:
-                self.duplicate += 1
-                return False
-            self._seen |= bit
-            if seq >= self._floor:
-                self.gaps -= 1
-        self.stale += 1
-        return False
-
-    def _take(self, msg: Any, seq: int, sent: int, seen: int) -> bool:
         self.latest = msg
-        self.newest_seq = seq
-        self.latest_sent_tick = sent
-        self._seen = seen
-        self.accepted += 1
+        if first:
+            self.peer = sender
         return True
 
     def receive(self, messages: Iterable[Any] | None) -> Any:
@@ -205,7 +190,7 @@ class Receiver:
             for m in messages:
                 self.offer(m)
         except Exception:
-            self.invalid += 1
+            self.state[K.RX_INVALID] += 1
         return self.latest
 
     # ---- output ------------------------------------------------------------------------------------------
@@ -213,7 +198,22 @@ class Receiver:
     @property
     def has_data(self) -> bool:
         """True once a message has been accepted."""
-        return self.newest_seq is not None
+        return bool(self.state[K.RX_HAS])
+
+    @property
+    def epoch(self) -> int | None:
+        """The current session's epoch (``None`` before the first message)."""
+        return int(self.state[K.RX_EPOCH]) if self.state[K.RX_HAS] else None
+
+    @property
+    def newest_seq(self) -> int | None:
+        """The newest accepted sequence number (``None`` before the first message)."""
+        return int(self.state[K.RX_NEWEST]) if self.state[K.RX_HAS] else None
+
+    @property
+    def latest_sent_tick(self) -> int | None:
+        """``sent_tick`` of the held message (``None`` before the first message)."""
+        return int(self.state[K.RX_SENT]) if self.state[K.RX_HAS] else None
 
     def age(self, now_tick: int) -> int | None:
         """Age of the held data in ticks, ``now_tick - sent_tick`` of the accepted message (``None`` before
@@ -225,6 +225,14 @@ class Receiver:
 
     def counters(self) -> dict[str, int]:
         """The counters as a dict."""
-        return {"accepted": self.accepted, "stale": self.stale, "duplicate": self.duplicate,
-                "invalid": self.invalid, "wrong_sender": self.wrong_sender, "stale_epoch": self.stale_epoch,
-                "epoch_changes": self.epoch_changes, "gaps": self.gaps}
+        s = self.state
+        return {name: int(s[i]) for name, i in K.RX_COUNTERS}
+
+
+def _counter(name: str, slot: int) -> property:
+    return property(lambda self: int(self.state[slot]), doc=f"counter: {name}")
+
+
+for _name, _slot in K.RX_COUNTERS:
+    setattr(Receiver, _name, _counter(_name, _slot))
+del _name, _slot
