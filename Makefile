@@ -33,6 +33,11 @@ clean:
 ## make compose-demo: the demo as containers (docker-compose.yml): builds the image (BASE=IMAGE overrides its
 ## base, BASE=local builds on a Debian base made here with debootstrap; RELAY=1 runs master -> link -> slave),
 ## runs it, checks it like `make demo`, prints the run folder and tears everything down (docs/compose.md)
-.PHONY: compose-demo
+.PHONY: compose-demo test-compose
+## make test-compose: the compose tests including the demo on a real Docker engine (started here if installed;
+## 2-4 minutes: not part of make test)
+test-compose: $(STAMP)
+	TELEOP_COMPOSE_DEMO=1 $(BIN)/python -m pytest -q tests/test_compose.py
+
 compose-demo: $(STAMP)
 	$(BIN)/python tests/compose/compose_demo.py $(if $(BASE),--base $(BASE)) $(if $(RELAY),--relay)

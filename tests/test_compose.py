@@ -8,15 +8,16 @@ Without an engine (any machine):
 * the relay profile's three commands run as local processes on loopback for a few seconds (container paths
   and host names mapped to a temporary folder and 127.0.0.1) and frames pass through the relay.
 
-On a real engine (tests/compose/compose_demo.py; slow: about 70 s for both when the image is cached): whenever a Docker engine
-answers, or can be started here (dockerd installed, root: the test starts it and stops it by its pid), the
+On a real engine (tests/compose/compose_demo.py; slow: about 70 s for both when the image is cached, 3 minutes on
+a loaded machine; opt-in, see below): whenever a Docker engine answers, or can be started here (dockerd installed, root: the test starts it and stops it by its pid), the
 image is built from the Dockerfile on a local Debian base (``teleop-base/bookworm-py:1``, made once with
 debootstrap and kept by the engine; never pulled) and the inline and relay demos are run with
 docker-compose. Each run must give ../shared/checks/demo's verdicts for the process demo: both sides'
 summary.json with messages received, the slave's peak force within 1.1 x its force limit, every .rrd passing
 ``rerun rrd verify`` with both sides in the recordings, ticks_logged == ticks_run, nothing left running (no
 container, no network); the relay run must show frames forwarded by the relay. Skipped, with the reason, when
-no engine, docker-compose, base image or debootstrap is available. TELEOP_COMPOSE_DEMO=0 skips them too.
+no engine, docker-compose, base image or debootstrap is available. They run only when asked for
+(``make test-compose``, i.e. TELEOP_COMPOSE_DEMO=1): `make test` keeps the engine-free part.
 """
 
 import contextlib
@@ -167,8 +168,10 @@ def test_relay_commands_run_locally(tmp_path):
 def engine():
     """The engine and the base image, under the machine-wide lock (taken first: a concurrent session's test may
     have started the daemon it sees and stop it when done)."""
-    if os.environ.get("TELEOP_COMPOSE_DEMO", "1") == "0":
-        pytest.skip("TELEOP_COMPOSE_DEMO=0")
+    # opt-in (make test-compose): building the image and running both profiles costs 2-4 minutes even with the
+    # base image cached, which alone would take the suite past its 10-minute budget on a 2-core CI machine
+    if os.environ.get("TELEOP_COMPOSE_DEMO", "0") != "1":
+        pytest.skip("the demo on a real engine runs with `make test-compose` (TELEOP_COMPOSE_DEMO=1)")
     with contextlib.ExitStack() as stack:
         try:
             stack.enter_context(cdemo.machine_lock())
