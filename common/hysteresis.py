@@ -20,8 +20,38 @@ from __future__ import annotations
 
 import math
 
+from common.jit import kernel
+
+
+@kernel
+def bouc_wen_advance(alpha, beta, gamma, h, du):
+    """Hysteresis voltage after the input changes by ``du`` volts (exact along the jump; module docstring)."""
+    if du == 0.0:
+        return h
+    s = 1.0 if du > 0.0 else -1.0
+    v = abs(du)
+    a = alpha
+    for _ in range(2):
+        sh = 1.0 if h > 0.0 else (-1.0 if h < 0.0 else s)
+        kappa = beta + gamma * s * sh
+        if kappa <= 0.0:  # gamma = -beta on this branch: no saturation, h grows linearly
+            return h + s * a * v
+        hs = s * a / kappa
+        h_new = hs + (h - hs) * math.exp(-kappa * v)
+        # does h cross zero inside this jump (moving from the sign opposite to s toward s)?
+        if h != 0.0 and sh != s and (h_new > 0.0) != (h > 0.0):
+            # time-to-zero: 0 = hs + (h - hs) e^{-kappa v*}
+            v_star = -math.log(-hs / (h - hs)) / kappa
+            v -= v_star
+            h = 0.0
+            continue
+        return h_new
+    return h
+
 
 class BoucWen:
+    """The Bouc-Wen constants; :meth:`advance` is the compiled :func:`bouc_wen_advance`."""
+
     __slots__ = ("alpha", "beta", "gamma")
 
     def __init__(self, alpha: float, beta: float, gamma: float = 0.0):
@@ -31,24 +61,4 @@ class BoucWen:
 
     def advance(self, h: float, du: float) -> float:
         """Hysteresis voltage after the input changes by ``du`` volts (exact along the jump)."""
-        if du == 0.0:
-            return h
-        s = 1.0 if du > 0.0 else -1.0
-        v = abs(du)
-        a = self.alpha
-        for _ in range(2):
-            sh = 1.0 if h > 0.0 else (-1.0 if h < 0.0 else s)
-            kappa = self.beta + self.gamma * s * sh
-            if kappa <= 0.0:  # gamma = -beta on this branch: no saturation, h grows linearly
-                return h + s * a * v
-            hs = s * a / kappa
-            h_new = hs + (h - hs) * math.exp(-kappa * v)
-            # does h cross zero inside this jump (moving from the sign opposite to s toward s)?
-            if h != 0.0 and sh != s and (h_new > 0.0) != (h > 0.0):
-                # time-to-zero: 0 = hs + (h - hs) e^{-kappa v*}
-                v_star = -math.log(-hs / (h - hs)) / kappa
-                v -= v_star
-                h = 0.0
-                continue
-            return h_new
-        return h
+        return bouc_wen_advance(self.alpha, self.beta, self.gamma, float(h), float(du))

@@ -15,7 +15,7 @@ step, and two spring-damper couplings that are part of the linear dynamics so th
   **on the environment** is then ``F_env = K_e (x - x_w) + b_e (v - v_w)`` (eq. 3.4, the sign convention of
   the whole code base: what the PEA's load cell reads) and the device feels ``-F_env``.
 
-Discretisation: exact zero-order hold through the matrix exponential (scipy) of an augmented linear system
+Discretisation: exact zero-order hold through the matrix exponential of an augmented linear system
 whose extra states are the held inputs (``u_eff``, ``f_dev``, zero derivative) and the anchors (hand and
 walls), which move at their held velocities during the step (first-order hold on anchor positions). One
 transition matrix is computed per contact mode (free, + wall, - wall, both). A step during which the contact
@@ -26,6 +26,14 @@ Optional Coulomb friction (the RE-40, off by default) enters as a force held ove
 velocity at the start of the step, and sticks (velocity held at zero) while the other forces stay below it.
 
 Decaying states are flushed to zero below 1e-280 in magnitude so no subnormal floats slow the loop.
+
+Compiled (issue 10): :func:`plant_step` / :func:`pea_step` are ``common.jit.kernel`` functions of a packed
+parameter array ``P`` (:func:`pack_contact` / :func:`pack_pea`: the per-mode exact-ZOH rows from scipy's expm,
+computed once) and a state array ``S`` (:class:`PlantState` is a view of it). scipy's expm cannot run
+compiled, so the split step's exp(A tau) at arbitrary tau is :func:`expm_small` (scaling and squaring with the
+(13, 13) Pade approximant, explicit loops): on a tick that crosses a wall surface the result differs from the
+scipy-based code it replaced by rounding only (<= 1e-15 relative measured on those ticks; the golden traces'
+record of what that changes downstream is in the issue note).
 """
 
 from __future__ import annotations
@@ -36,6 +44,8 @@ import math
 import numpy as np
 from scipy.linalg import expm
 
+from common.hysteresis import bouc_wen_advance
+from common.jit import kernel
 from common.params import ConfigError, Params, param
 
 # indices of the augmented state z
@@ -152,25 +162,384 @@ def augmented_matrix(mech: Mechanics, hand_k: float, hand_b: float, walls: tuple
     return a
 
 
+# ----------------------------------------------------------------------------------------------------------
+# compiled form (issue 10): parameters packed once into a float64 array P, state in a float64 array S
+# ----------------------------------------------------------------------------------------------------------
+
+#: P layout of a :class:`ContactPlant` (``pack_contact``): limits, mechanics, walls, then per contact mode
+#: ``mode = c1 + 2 c2`` the exact-ZOH rows (20 floats: row x then row v of exp(A dt)) and A itself (100 floats,
+#: for the split step's exp(A tau) at arbitrary tau)
+(P_UMIN, P_UMAX, P_COUL, P_GAIN, P_STIFF, P_HK, P_HB, P_NW, P_S1, P_S2, P_K1, P_B1, P_K2, P_B2, P_DT) = range(15)
+P_ROWS = 16
+P_MATS = P_ROWS + 4 * 20
+P_SIZE = P_MATS + 4 * _NZ * _NZ
+#: S layout of a :class:`PlantState`
+S_X, S_V, S_C1, S_C2, S_H, S_UPREV, S_SW = range(7)
+S_SIZE = 7
+#: P layout of a :class:`PEAPlant` (``pack_pea``): its amplifier limits and Bouc-Wen, then the inner plant
+PP_UMIN, PP_UMAX, PP_HYST, PP_ALPHA, PP_BETA, PP_GAMMA = range(6)
+PP_INNER = 8
+PP_SIZE = PP_INNER + P_SIZE
+
+# Pade (13, 13) coefficients and the scaling threshold theta_13 (Higham 2005, the algorithm scipy's expm uses)
+_PADE13 = (64764752532480000.0, 32382376266240000.0, 7771770303897600.0, 1187353796428800.0,
+           129060195264000.0, 10559470521600.0, 670442572800.0, 33522128640.0, 1323241920.0, 40840800.0,
+           960960.0, 16380.0, 182.0, 1.0)
+_THETA13 = 5.371920351148152
+
+
+@kernel
+def _matmul(a, b):
+    n = a.shape[0]
+    c = np.zeros((n, n))
+    for i in range(n):
+        for k in range(n):
+            aik = a[i, k]
+            if aik != 0.0:
+                for j in range(n):
+                    c[i, j] += aik * b[k, j]
+    return c
+
+
+@kernel
+def expm_small(m):
+    """exp(m) of a small dense matrix: scaling and squaring with the (13, 13) Pade approximant (Higham 2005).
+    Written with explicit loops (no BLAS/LAPACK), so the compiled and the uncompiled run agree bit for bit;
+    the split step below is its only user (scipy's expm cannot run in compiled code)."""
+    n = m.shape[0]
+    # balance first (Parlett-Reinsch, radix 2: exact scalings, exp(m) = D exp(D^-1 m D) D^-1): the PEA's
+    # augmented matrix has entries from 1 to 1e10, and unbalanced its norm forces ~18 squarings that cost
+    # 1e-8 of relative accuracy
+    m = m.copy()
+    dsc = np.ones(n)
+    done = False
+    while not done:
+        done = True
+        for i in range(n):
+            c = 0.0
+            r = 0.0
+            for j in range(n):
+                if j != i:
+                    c += abs(m[j, i])
+                    r += abs(m[i, j])
+            if c == 0.0 or r == 0.0:
+                continue
+            g = r / 2.0
+            f = 1.0
+            tot = c + r
+            while c < g:
+                f *= 2.0
+                c *= 4.0
+            g = r * 2.0
+            while c > g:
+                f /= 2.0
+                c /= 4.0
+            if (c + r) / f < 0.95 * tot:
+                done = False
+                dsc[i] *= f
+                for j in range(n):
+                    m[i, j] /= f
+                for j in range(n):
+                    m[j, i] *= f
+    norm = 0.0
+    for j in range(n):
+        col = 0.0
+        for i in range(n):
+            col += abs(m[i, j])
+        norm = max(norm, col)
+    s = 0
+    if norm > _THETA13:
+        s = int(math.ceil(math.log2(norm / _THETA13)))
+    a = m * (1.0 / 2.0 ** s)
+    b = _PADE13
+    a2 = _matmul(a, a)
+    a4 = _matmul(a2, a2)
+    a6 = _matmul(a4, a2)
+    w1 = b[13] * a6 + b[11] * a4 + b[9] * a2
+    w2 = b[7] * a6 + b[5] * a4 + b[3] * a2
+    z1 = b[12] * a6 + b[10] * a4 + b[8] * a2
+    z2 = b[6] * a6 + b[4] * a4 + b[2] * a2
+    for i in range(n):
+        w2[i, i] += b[1]
+        z2[i, i] += b[0]
+    u = _matmul(a, _matmul(a6, w1) + w2)
+    v = _matmul(a6, z1) + z2
+    # solve (v - u) r = (v + u) by Gaussian elimination with partial pivoting
+    lhs = v - u
+    r = v + u
+    for col in range(n):
+        piv = col
+        big = abs(lhs[col, col])
+        for i in range(col + 1, n):
+            if abs(lhs[i, col]) > big:
+                big, piv = abs(lhs[i, col]), i
+        if piv != col:
+            for j in range(n):
+                lhs[col, j], lhs[piv, j] = lhs[piv, j], lhs[col, j]
+                r[col, j], r[piv, j] = r[piv, j], r[col, j]
+        d = lhs[col, col]
+        for i in range(col + 1, n):
+            f = lhs[i, col] / d
+            if f != 0.0:
+                for j in range(col, n):
+                    lhs[i, j] -= f * lhs[col, j]
+                for j in range(n):
+                    r[i, j] -= f * r[col, j]
+    for col in range(n - 1, -1, -1):
+        d = lhs[col, col]
+        for j in range(n):
+            acc = r[col, j]
+            for k in range(col + 1, n):
+                acc -= lhs[col, k] * r[k, j]
+            r[col, j] = acc / d
+    for _ in range(s):
+        r = _matmul(r, r)
+    for i in range(n):
+        for j in range(n):
+            r[i, j] = r[i, j] * dsc[i] / dsc[j]
+    return r
+
+
+@kernel
+def _advance(p, mode, z, tau):
+    """exp(A_mode tau) z (the exact solution of the augmented system over tau)."""
+    a = p[P_MATS + mode * 100:P_MATS + (mode + 1) * 100].copy().reshape((_NZ, _NZ))
+    e = expm_small(a * tau)
+    out = np.zeros(_NZ)
+    for i in range(_NZ):
+        acc = 0.0
+        for j in range(_NZ):
+            acc += e[i, j] * z[j]
+        out[i] = acc
+    return out
+
+
+@kernel
+def _pen(p, i, x, xw):
+    """Penetration of wall ``i`` (> 0: in contact); -1 for an absent wall."""
+    s = p[P_S1 + i]
+    return s * (x - xw) if s != 0.0 else -1.0
+
+
+@kernel
+def plant_contact_force(p, s, xw1, vw1, xw2, vw2):
+    """Force on the environment (eq. 3.4 sign) of the walls the state penetrates (penetration > 0)."""
+    f = 0.0
+    x, v = s[S_X], s[S_V]
+    nw = int(p[P_NW])
+    for i in range(nw):
+        xw = xw1 if i == 0 else xw2
+        vw = vw1 if i == 0 else vw2
+        if p[P_S1 + i] * (x - xw) > 0.0:
+            f += p[P_K1 + 2 * i] * (x - xw) + p[P_B1 + 2 * i] * (v - vw)
+    return f
+
+
+@kernel
+def _crossing_time(p, mode, z, horizon, i):
+    """Time in (0, horizon] at which wall i's penetration crosses zero under ``mode`` (Newton, bracketed)."""
+    sd = p[P_S1 + i]
+    xi = _XW1 if i == 0 else _XW2
+    vi = xi + 1
+    lo, hi = 0.0, horizon
+    p_lo = sd * (z[_X] - z[xi])
+    tau = horizon * 0.5
+    zt = _advance(p, mode, z, hi)
+    p_hi = sd * (zt[_X] - zt[xi])
+    if p_hi - p_lo != 0.0:
+        tau = min(max(horizon * p_lo / (p_lo - p_hi), 0.0), horizon)
+    for _ in range(30):
+        zt = _advance(p, mode, z, tau)
+        pv, dp = sd * (zt[_X] - zt[xi]), sd * (zt[_V] - zt[vi])
+        if abs(pv) <= 1e-15 * (abs(z[_X]) + 1e-12):
+            break
+        if (pv > 0.0) == (p_lo > 0.0):
+            lo = tau
+        else:
+            hi = tau
+        t_new = tau - pv / dp if dp != 0.0 else 0.5 * (lo + hi)
+        if not (lo < t_new < hi):
+            t_new = 0.5 * (lo + hi)
+        if abs(t_new - tau) <= 1e-16 * horizon:
+            tau = t_new
+            break
+        tau = t_new
+    return tau
+
+
+@kernel
+def _split_step(p, mode, x, v, u, f_dev, x_h, v_h, xw1, vw1, xw2, vw2):
+    """Integrate one step exactly across contact switches (Newton on the penetration's zero crossing);
+    returns (x, v, mode)."""
+    z = np.array([x, v, u, f_dev, x_h, v_h, xw1, vw1, xw2, vw2])
+    remaining = p[P_DT]
+    nw = int(p[P_NW])
+    for _ in range(4):  # at most a few switches in one step
+        z_end = _advance(p, mode, z, remaining)
+        e1 = _pen(p, 0, z_end[_X], z_end[_XW1]) > 0.0
+        e2 = _pen(p, 1, z_end[_X], z_end[_XW2]) > 0.0
+        end_mode = int(e1) + 2 * int(e2)
+        if end_mode == mode:
+            return z_end[_X], z_end[_V], mode
+        # the wall whose state changes first: locate its crossing time within (0, remaining]
+        best_tau, best_i = remaining, -1
+        for i in range(nw):
+            bit = 1 << i
+            if (end_mode & bit) == (mode & bit):
+                continue
+            tau = _crossing_time(p, mode, z, remaining, i)
+            if tau < best_tau or best_i < 0:
+                best_tau, best_i = tau, i
+        z = _advance(p, mode, z, best_tau)
+        mode = mode ^ (1 << best_i)
+        # place the state exactly on the wall surface so no spring energy is created or lost
+        z[_X] = z[_XW1 if best_i == 0 else _XW2]
+        remaining -= best_tau
+        if remaining <= 0.0:
+            return z[_X], z[_V], mode
+    z_end = _advance(p, mode, z, remaining)
+    return z_end[_X], z_end[_V], mode
+
+
+@kernel
+def _friction(p, s, u, f_dev, x_h, v_h, xw1, vw1, xw2, vw2):
+    """Coulomb friction force held over the step, and whether the device sticks (Karnopp-style)."""
+    fc = p[P_COUL]
+    v = s[S_V]
+    if v != 0.0:
+        return (-fc if v > 0.0 else fc), False
+    x = s[S_X]
+    f_other = (p[P_GAIN] * u + f_dev + p[P_HK] * (x_h - x) + p[P_HB] * v_h
+               - p[P_STIFF] * x - plant_contact_force(p, s, xw1, vw1, xw2, vw2))
+    if abs(f_other) <= fc:
+        return 0.0, True
+    return (-fc if f_other > 0.0 else fc), False
+
+
+@kernel
+def plant_step(p, s, u, f_dev, x_h, v_h, xw1, vw1, xw2, vw2):
+    """One exact-ZOH step of (A.1.1)/(A.2.11) with hand and walls (module docstring); returns the applied u."""
+    if u > p[P_UMAX]:
+        u = p[P_UMAX]
+    elif u < p[P_UMIN]:
+        u = p[P_UMIN]
+    x, v = s[S_X], s[S_V]
+    if p[P_COUL] > 0.0:
+        f_fric, stuck = _friction(p, s, u, f_dev, x_h, v_h, xw1, vw1, xw2, vw2)
+        if stuck:  # static friction balances every other force
+            s[S_UPREV] = u
+            return u
+        f_dev = f_dev + f_fric
+    mode = int(s[S_C1]) + 2 * int(s[S_C2])
+    # contact state at the start of the step (penetration > 0 means in contact)
+    start = int(_pen(p, 0, x, xw1) > 0.0) + 2 * int(_pen(p, 1, x, xw2) > 0.0)
+    if start != mode:
+        mode = start
+        s[S_SW] += 1.0
+    o = P_ROWS + 20 * mode
+    xn = (p[o] * x + p[o + 1] * v + p[o + 2] * u + p[o + 3] * f_dev + p[o + 4] * x_h + p[o + 5] * v_h
+          + p[o + 6] * xw1 + p[o + 7] * vw1 + p[o + 8] * xw2 + p[o + 9] * vw2)
+    o += 10
+    vn = (p[o] * x + p[o + 1] * v + p[o + 2] * u + p[o + 3] * f_dev + p[o + 4] * x_h + p[o + 5] * v_h
+          + p[o + 6] * xw1 + p[o + 7] * vw1 + p[o + 8] * xw2 + p[o + 9] * vw2)
+    dt = p[P_DT]
+    end = int(_pen(p, 0, xn, xw1 + vw1 * dt) > 0.0) + 2 * int(_pen(p, 1, xn, xw2 + vw2 * dt) > 0.0)
+    if end != mode and p[P_NW] > 0.0:
+        xn, vn, mode = _split_step(p, mode, x, v, u, f_dev, x_h, v_h, xw1, vw1, xw2, vw2)
+        s[S_SW] += 1.0
+    if p[P_COUL] > 0.0 and v != 0.0 and (vn > 0.0) != (v > 0.0):
+        vn = 0.0  # friction stops the motion within the step; it does not reverse it
+    if -_FLUSH < xn < _FLUSH:
+        xn = 0.0
+    if -_FLUSH < vn < _FLUSH:
+        vn = 0.0
+    s[S_X], s[S_V] = xn, vn
+    s[S_C1], s[S_C2] = float(mode & 1), float(mode >> 1)
+    s[S_UPREV] = u
+    return u
+
+
+@kernel
+def pea_step(p, s, u_in, f_dev, x_h, v_h, xw1, vw1, xw2, vw2):
+    """The PEA: voltage limit -> Bouc-Wen hysteresis (u_p = u_in - h) -> exact-ZOH mechanics (A.2.11)."""
+    if u_in > p[PP_UMAX]:
+        u_in = p[PP_UMAX]
+    elif u_in < p[PP_UMIN]:
+        u_in = p[PP_UMIN]
+    if p[PP_HYST] != 0.0:
+        s[S_H] = bouc_wen_advance(p[PP_ALPHA], p[PP_BETA], p[PP_GAMMA], s[S_H], u_in - s[S_UPREV])
+    # the limit applies to u_in (above); the inner mechanics see u_p = u_in - h unclipped
+    plant_step(p[PP_INNER:], s, u_in - s[S_H], f_dev, x_h, v_h, xw1, vw1, xw2, vw2)
+    s[S_UPREV] = u_in
+    return u_in
+
+
+def pack_contact(mech: Mechanics, dt_s: float, hand_k: float, hand_b: float, walls) -> np.ndarray:
+    """P of a :class:`ContactPlant`; the exact-ZOH rows come from scipy's expm, once, here."""
+    p = np.zeros(P_SIZE)
+    p[P_UMIN], p[P_UMAX], p[P_COUL] = mech.u_min, mech.u_max, mech.coulomb
+    p[P_GAIN], p[P_STIFF], p[P_HK], p[P_HB] = mech.input_gain, mech.stiffness, hand_k, hand_b
+    p[P_NW], p[P_DT] = len(walls), dt_s
+    for i, w in enumerate(walls):
+        p[P_S1 + i], p[P_K1 + 2 * i], p[P_B1 + 2 * i] = w.side, w.stiffness, w.damping
+    for c1 in (False, True):
+        for c2 in (False, True):
+            if (c2 and len(walls) < 2) or (c1 and len(walls) < 1):
+                continue
+            mode = int(c1) + 2 * int(c2)
+            a = augmented_matrix(mech, hand_k, hand_b, tuple(walls), (c1, c2)[:len(walls)])
+            phi = expm(a * dt_s)
+            p[P_ROWS + 20 * mode:P_ROWS + 20 * mode + 10] = phi[_X]
+            p[P_ROWS + 20 * mode + 10:P_ROWS + 20 * mode + 20] = phi[_V]
+            p[P_MATS + 100 * mode:P_MATS + 100 * (mode + 1)] = a.ravel()
+    return p
+
+
 class PlantState:
-    """Mutable plant state: position ``x``, velocity ``v`` and which walls are in contact."""
+    """Mutable plant state: position ``x``, velocity ``v`` and which walls are in contact; attributes are views
+    of the float64 array ``s`` (layout ``S_*``), which the compiled steps update in place."""
 
-    __slots__ = ("x", "v", "contact", "h", "u_prev_in", "switches")
+    __slots__ = ("s",)
 
-    def __init__(self, x: float = 0.0, v: float = 0.0, h: float = 0.0):
-        self.x = float(x)
-        self.v = float(v)
-        self.contact = (False, False)
-        self.h = float(h)            # hysteresis voltage (PEA only)
-        self.u_prev_in = 0.0         # last applied input voltage/current (for the hysteresis jump)
-        self.switches = 0            # number of contact switches so far
+    def __init__(self, x: float = 0.0, v: float = 0.0, h: float = 0.0, s: np.ndarray | None = None):
+        self.s = np.zeros(S_SIZE) if s is None else s
+        self.s[:] = 0.0
+        self.s[S_X], self.s[S_V], self.s[S_H] = x, v, h
+
+    def _get(i):
+        return property(lambda self: float(self.s[i]), lambda self, val: self.s.__setitem__(i, val))
+
+    x = _get(S_X)
+    v = _get(S_V)
+    h = _get(S_H)                # hysteresis voltage (PEA only)
+    u_prev_in = _get(S_UPREV)    # last applied input voltage/current (for the hysteresis jump)
+    del _get
+
+    @property
+    def contact(self) -> tuple[bool, bool]:
+        return bool(self.s[S_C1]), bool(self.s[S_C2])
+
+    @contact.setter
+    def contact(self, c) -> None:
+        c = tuple(c) + (False,) * (2 - len(c))
+        self.s[S_C1], self.s[S_C2] = float(bool(c[0])), float(bool(c[1]))
+
+    @property
+    def switches(self) -> int:
+        """Number of contact switches so far."""
+        return int(self.s[S_SW])
+
+    @switches.setter
+    def switches(self, n: int) -> None:
+        self.s[S_SW] = n
 
 
 class ContactPlant:
     """Exact-ZOH stepping of :class:`Mechanics` with a hand coupling and up to two walls.
 
     ``step(state, u, f_dev, x_h, v_h, x_w1, v_w1, x_w2, v_w2)`` advances ``state`` by ``dt_s`` in place and
-    returns the input actually applied (after the limit). Wall positions of absent walls are ignored.
+    returns the input actually applied (after the limit). Wall positions of absent walls are ignored. The step
+    is the compiled :func:`plant_step` on ``self.P`` (:func:`pack_contact`) and ``state.s``.
     """
 
     def __init__(self, mech: Mechanics, dt_s: float, hand_k: float = 0.0, hand_b: float = 0.0,
@@ -188,154 +557,17 @@ class ContactPlant:
         self.hand_k = float(hand_k)
         self.hand_b = float(hand_b)
         self.walls = tuple(walls)
-        self._sides = tuple(w.side for w in self.walls) + (0,) * (2 - len(self.walls))
-        self._mats: dict[tuple[bool, bool], np.ndarray] = {}
-        self._rows: dict[tuple[bool, bool], tuple] = {}
-        for c1 in (False, True):
-            for c2 in (False, True):
-                if (c2 and len(self.walls) < 2) or (c1 and len(self.walls) < 1):
-                    continue
-                key = (c1, c2)
-                a = augmented_matrix(mech, self.hand_k, self.hand_b, self.walls, key[:len(self.walls)])
-                self._mats[key] = a
-                phi = expm(a * self.dt)
-                self._rows[key] = (tuple(float(c) for c in phi[_X]), tuple(float(c) for c in phi[_V]))
-
-    # -- helpers -----------------------------------------------------------------------------------------
-    def _penetrations(self, x: float, xw1: float, xw2: float) -> tuple[float, float]:
-        s1, s2 = self._sides
-        return (s1 * (x - xw1) if s1 else -1.0, s2 * (x - xw2) if s2 else -1.0)
+        self.P = pack_contact(mech, self.dt, self.hand_k, self.hand_b, self.walls)
 
     def contact_force(self, state: PlantState, xw1: float = 0.0, vw1: float = 0.0, xw2: float = 0.0,
                       vw2: float = 0.0) -> float:
         """Force on the environment (eq. 3.4 sign) of the walls the state penetrates (penetration > 0)."""
-        f = 0.0
-        x, v = state.x, state.v
-        for w, xw, vw in zip(self.walls, (xw1, xw2), (vw1, vw2)):
-            if w.side * (x - xw) > 0.0:
-                f += w.stiffness * (x - xw) + w.damping * (v - vw)
-        return f
-
-    def _advance(self, key, z: np.ndarray, tau: float) -> np.ndarray:
-        return expm(self._mats[key] * tau) @ z
+        return plant_contact_force(self.P, state.s, float(xw1), float(vw1), float(xw2), float(vw2))
 
     def step(self, state: PlantState, u: float, f_dev: float = 0.0, x_h: float = 0.0, v_h: float = 0.0,
              xw1: float = 0.0, vw1: float = 0.0, xw2: float = 0.0, vw2: float = 0.0) -> float:
-        mech = self.mech
-        if u > mech.u_max:
-            u = mech.u_max
-        elif u < mech.u_min:
-            u = mech.u_min
-        x, v = state.x, state.v
-        if mech.coulomb > 0.0:
-            f_fric = self._friction(state, u, f_dev, x_h, v_h, xw1, vw1, xw2, vw2)
-            if f_fric is None:  # stuck: static friction balances every other force
-                state.u_prev_in = u
-                return u
-            f_dev = f_dev + f_fric
-        key = state.contact
-        # contact state at the start of the step (penetration > 0 means in contact)
-        p1, p2 = self._penetrations(x, xw1, xw2)
-        start_key = (p1 > 0.0, p2 > 0.0)
-        if start_key != key:
-            key = start_key
-            state.switches += 1
-        r0, r1 = self._rows[key]
-        xn = (r0[0] * x + r0[1] * v + r0[2] * u + r0[3] * f_dev + r0[4] * x_h + r0[5] * v_h
-              + r0[6] * xw1 + r0[7] * vw1 + r0[8] * xw2 + r0[9] * vw2)
-        vn = (r1[0] * x + r1[1] * v + r1[2] * u + r1[3] * f_dev + r1[4] * x_h + r1[5] * v_h
-              + r1[6] * xw1 + r1[7] * vw1 + r1[8] * xw2 + r1[9] * vw2)
-        dt = self.dt
-        q1, q2 = self._penetrations(xn, xw1 + vw1 * dt, xw2 + vw2 * dt)
-        end_key = (q1 > 0.0, q2 > 0.0)
-        if end_key != key and self.walls:
-            xn, vn, key = self._split_step(key, x, v, u, f_dev, x_h, v_h, xw1, vw1, xw2, vw2)
-            state.switches += 1
-        if mech.coulomb > 0.0 and v != 0.0 and (vn > 0.0) != (v > 0.0):
-            vn = 0.0  # friction stops the motion within the step; it does not reverse it
-        if -_FLUSH < xn < _FLUSH:
-            xn = 0.0
-        if -_FLUSH < vn < _FLUSH:
-            vn = 0.0
-        state.x, state.v, state.contact = xn, vn, key
-        state.u_prev_in = u
-        return u
-
-    def _split_step(self, key, x, v, u, f_dev, x_h, v_h, xw1, vw1, xw2, vw2):
-        """Integrate one step exactly across contact switches (Newton on the penetration's zero crossing)."""
-        z = np.array([x, v, u, f_dev, x_h, v_h, xw1, vw1, xw2, vw2], dtype=float)
-        remaining = self.dt
-        for _ in range(4):  # at most a few switches in one step
-            z_end = self._advance(key, z, remaining)
-            pe = self._penetrations(z_end[_X], z_end[_XW1], z_end[_XW2])
-            end_key = (pe[0] > 0.0, pe[1] > 0.0)
-            if end_key == key:
-                return float(z_end[_X]), float(z_end[_V]), key
-            # the wall whose state changes first: locate its crossing time within (0, remaining]
-            best_tau, best_i = remaining, None
-            for i in range(len(self.walls)):
-                if end_key[i] == key[i]:
-                    continue
-                tau = self._crossing_time(key, z, remaining, i)
-                if tau < best_tau or best_i is None:
-                    best_tau, best_i = tau, i
-            z = self._advance(key, z, best_tau)
-            k = list(key)
-            k[best_i] = not k[best_i]
-            key = (k[0], k[1])
-            # place the state exactly on the wall surface so no spring energy is created or lost
-            xi = _XW1 if best_i == 0 else _XW2
-            z[_X] = z[xi]
-            remaining -= best_tau
-            if remaining <= 0.0:
-                return float(z[_X]), float(z[_V]), key
-        z_end = self._advance(key, z, remaining)
-        return float(z_end[_X]), float(z_end[_V]), key
-
-    def _crossing_time(self, key, z, horizon: float, i: int) -> float:
-        """Time in (0, horizon] at which wall i's penetration crosses zero under mode ``key``."""
-        s = self._sides[i]
-        xi, vi = (_XW1, _VW1) if i == 0 else (_XW2, _VW2)
-        a = self._mats[key]
-
-        def pen(tau: float) -> tuple[float, float]:
-            zt = expm(a * tau) @ z
-            return s * (zt[_X] - zt[xi]), s * (zt[_V] - zt[vi])
-
-        lo, hi = 0.0, horizon
-        p_lo = s * (z[_X] - z[xi])
-        tau = horizon * 0.5
-        p_hi, _ = pen(hi)
-        if p_hi - p_lo != 0.0:
-            tau = min(max(horizon * p_lo / (p_lo - p_hi), 0.0), horizon)
-        for _ in range(30):
-            p, dp = pen(tau)
-            if abs(p) <= 1e-15 * (abs(z[_X]) + 1e-12):
-                break
-            if (p > 0.0) == (p_lo > 0.0):
-                lo = tau
-            else:
-                hi = tau
-            t_new = tau - p / dp if dp != 0.0 else 0.5 * (lo + hi)
-            if not (lo < t_new < hi):
-                t_new = 0.5 * (lo + hi)
-            if abs(t_new - tau) <= 1e-16 * horizon:
-                tau = t_new
-                break
-            tau = t_new
-        return tau
-
-    def _friction(self, state, u, f_dev, x_h, v_h, xw1, vw1, xw2, vw2) -> float | None:
-        """Coulomb friction force held over the step; None when the device sticks (Karnopp-style)."""
-        fc = self.mech.coulomb
-        if state.v != 0.0:
-            return -fc if state.v > 0.0 else fc
-        mech = self.mech
-        f_other = (mech.input_gain * u + f_dev + self.hand_k * (x_h - state.x) + self.hand_b * v_h
-                   - mech.stiffness * state.x - self.contact_force(state, xw1, vw1, xw2, vw2))
-        if abs(f_other) <= fc:
-            return None
-        return -fc if f_other > 0.0 else fc
+        return plant_step(self.P, state.s, float(u), float(f_dev), float(x_h), float(v_h), float(xw1),
+                          float(vw1), float(xw2), float(vw2))
 
 
 def dc_motor(p: DCMotorParams, dt_s: float, hand_k: float = 0.0, hand_b: float = 0.0,
@@ -344,12 +576,23 @@ def dc_motor(p: DCMotorParams, dt_s: float, hand_k: float = 0.0, hand_b: float =
     return ContactPlant(dc_motor_mechanics(p), dt_s, hand_k, hand_b, walls)
 
 
+def pack_pea(p: PEAParams, inner_P: np.ndarray) -> np.ndarray:
+    """P of a :class:`PEAPlant`: amplifier limits, Bouc-Wen constants, then the inner plant's P."""
+    out = np.zeros(PP_SIZE)
+    out[PP_UMIN], out[PP_UMAX] = p.voltage_min_v, p.voltage_max_v
+    out[PP_HYST] = 1.0 if p.hysteresis else 0.0
+    out[PP_ALPHA], out[PP_BETA], out[PP_GAMMA] = p.hyst_alpha, p.hyst_beta, p.hyst_gamma
+    out[PP_INNER:] = inner_P
+    return out
+
+
 class PEAPlant:
-    """The PEA: voltage limit -> Bouc-Wen hysteresis (u_p = u_in - h) -> exact-ZOH mechanics (A.2.11)."""
+    """The PEA: voltage limit -> Bouc-Wen hysteresis (u_p = u_in - h) -> exact-ZOH mechanics (A.2.11);
+    the compiled :func:`pea_step` on ``self.P`` (:func:`pack_pea`)."""
 
     def __init__(self, p: PEAParams, dt_s: float, walls: tuple[WallSpec, ...] = (), hand_k: float = 0.0,
                  hand_b: float = 0.0):
-        from common.hysteresis import BoucWen  # local import keeps the module graph flat
+        from common.hysteresis import BoucWen
         self.params = p
         self.mech = pea_mechanics(p)
         unclipped = dataclasses.replace(self.mech, u_min=-math.inf, u_max=math.inf)
@@ -357,20 +600,12 @@ class PEAPlant:
         self.hyst = BoucWen(p.hyst_alpha, p.hyst_beta, p.hyst_gamma) if p.hysteresis else None
         self.dt = self.inner.dt
         self.walls = self.inner.walls
+        self.P = pack_pea(p, self.inner.P)
 
     def step(self, state: PlantState, u_in: float, f_dev: float = 0.0, x_h: float = 0.0, v_h: float = 0.0,
              xw1: float = 0.0, vw1: float = 0.0, xw2: float = 0.0, vw2: float = 0.0) -> float:
-        mech = self.mech
-        if u_in > mech.u_max:
-            u_in = mech.u_max
-        elif u_in < mech.u_min:
-            u_in = mech.u_min
-        if self.hyst is not None:
-            state.h = self.hyst.advance(state.h, u_in - state.u_prev_in)
-        # the limit applies to u_in (above); the inner mechanics see u_p = u_in - h unclipped
-        self.inner.step(state, u_in - state.h, f_dev, x_h, v_h, xw1, vw1, xw2, vw2)
-        state.u_prev_in = u_in
-        return u_in
+        return pea_step(self.P, state.s, float(u_in), float(f_dev), float(x_h), float(v_h), float(xw1),
+                        float(vw1), float(xw2), float(vw2))
 
     def contact_force(self, state: PlantState, xw1: float = 0.0, vw1: float = 0.0, xw2: float = 0.0,
                       vw2: float = 0.0) -> float:
