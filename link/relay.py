@@ -68,13 +68,14 @@ def build_parser() -> argparse.ArgumentParser:
                     "(for machines with cores to spare, and for changing impairments while running). It applies "
                     "the scenario's to_slave and to_master link models, with the scenario's scripted link faults "
                     "([[faults]]: outage, burst_loss, jitter, duplicate, delay), to the frames it forwards, on the "
-                    "sides' timeline (--start-at).",
+                    "sides' timeline (their tick 0, learned from their start handshake, or --start-at).",
         epilog="On a 2-vCPU machine the relay cannot forward 2 x 10 kHz (Zenoh costs ~35-40 us of CPU per "
                "message there): it steps every --period-ms (default 1 ms) and the sides should publish at a "
                "lower rate (--exchange-every 4 on both). Run-time control: 'teleop link get' / 'teleop link set "
-               "to_slave.delay_ms=50' (a change keeps the fault timeline unless it gives a faults list). Give "
-               "the relay the sides' --start-at, so that a fault at at_s hits the frames sent around scenario "
-               "time at_s.")
+               "to_slave.delay_ms=50' (a change keeps the fault timeline unless it gives a faults list). "
+               "Scenario time 0 (for a fault at at_s) is the sides' tick 0: learned from their start handshake, "
+               "which the relay forwards (late by at most the quickest hello's one-way time), or given with "
+               "--start-at.")
     p.add_argument("--scenario", metavar="FILE.toml",
                    help="scenario file (its to_slave / to_master links and its link faults are used)")
     p.add_argument("--set", dest="overrides", metavar="KEY=VALUE", action="append", default=[],
@@ -93,8 +94,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="accepted for symmetry with the sides (the relay forwards whatever arrives)")
     p.add_argument("--start-at", type=float, default=None, metavar="MONOTONIC_S",
                    help="CLOCK_MONOTONIC time (s) of scenario time 0, the sides' --start-at: relay ticks and "
-                        "fault windows count from it, on the wall clock (default: the relay's own start). A "
-                        "time in the past is fine (a restarted relay picks up at the current tick)")
+                        "fault windows count from it, on the wall clock (default: the tick 0 the sides agree on "
+                        "in their start handshake, learned from their hellos). A time in the past is fine (a "
+                        "restarted relay picks up at the current tick)")
     p.add_argument("--duration-s", type=float, default=None, help="stop after this many seconds from the relay's "
                                                                    "start (default: run until SIGINT/SIGTERM)")
     p.add_argument("--seed", type=int, default=None, help="seed of the link's random numbers (default: scenario's)")
@@ -125,6 +127,49 @@ def check_start_at(start_at: float | None, now_s: float) -> None:
                           f"not time.time())")
 
 
+class StartFromHellos:
+    """The sides' tick 0 on the relay's clock, learned from the start handshake's hellos it forwards
+    (link/handshake.py), for a relay given no ``--start-at``.
+
+    A hello carries its sender's CLOCK_MONOTONIC at sending (``t_tx``) and, once agreed, tick 0 on the sender's
+    clock (``t0``). The relay has no round trip of its own, so it bounds the sender's clock offset from below:
+    ``offset = sender - relay >= t_tx - t_rx`` (the hello took a non-negative time to arrive); the largest
+    ``t_tx - t_rx`` seen (the quickest hello) is kept. Tick 0 on the relay's clock is then
+    ``t0 - offset``: late by at most the quickest hello's one-way time (microseconds on loopback and between
+    containers, which share the host's monotonic clock; the network's one-way latency across hosts). The
+    slave's announcement is preferred (it fixes tick 0), the master's (converted the same way) is used when
+    the slave's hellos do not reach the relay. Pure: fed by :meth:`offer`, read by :meth:`start`.
+    """
+
+    def __init__(self) -> None:
+        self.offset_lb: dict[str, float] = {}      # role -> max(t_tx - t_rx) seen
+        self.t0: dict[str, float] = {}             # role -> the latest announced tick 0 (sender's clock)
+        self.rejected = 0
+
+    def offer(self, role: str, frame: bytes, t_rx: float) -> None:
+        from link.handshake import decode_hello
+        try:
+            h = decode_hello(frame)
+        except ValueError:
+            self.rejected += 1
+            return
+        if h["role"] != role or h["t_tx"] is None:
+            self.rejected += 1
+            return
+        d = h["t_tx"] - t_rx
+        if role not in self.offset_lb or d > self.offset_lb[role]:
+            self.offset_lb[role] = d
+        if h["t0"] is not None:
+            self.t0[role] = h["t0"]
+
+    def start(self) -> tuple[float, str] | None:
+        """(tick 0 on the relay's clock, the role it was learned from), or None before any side announced it."""
+        for role in ("slave", "master"):
+            if role in self.t0:
+                return self.t0[role] - self.offset_lb[role], role
+        return None
+
+
 class Relay:
     """The relay's state: one link model per direction (fault timeline included), and the counters.
 
@@ -137,8 +182,9 @@ class Relay:
         self.start_s = start_s
         self.tick: int | None = None
         self.params = {"to_slave": self._own(to_slave, "to_slave"), "to_master": self._own(to_master, "to_master")}
-        self.links = {"to_slave": Link(self.params["to_slave"], seed=2 * seed),
-                      "to_master": Link(self.params["to_master"], seed=2 * seed + 1)}
+        self._seeds = {"to_slave": 2 * seed, "to_master": 2 * seed + 1}
+        self.links = {name: Link(self.params[name], seed=sd) for name, sd in self._seeds.items()}
+        self.dropped_on_start = 0      # frames in flight when the relay adopted the sides' start (adopt_start)
         self.lock = threading.Lock()
 
     @classmethod
@@ -155,6 +201,23 @@ class Relay:
             return dataclasses.replace(p, dt_s=self.period_s)
         except ConfigError as e:
             raise ConfigError(f"{where}: at the relay period {self.period_s * 1e3:g} ms: {e}") from None
+
+    def adopt_start(self, start_s: float) -> int:
+        """Move scenario time 0 to ``start_s`` (a start learned from the sides' hellos). Normally nothing is in
+        flight then (the sides send data only after agreeing on tick 0); a relay that came up while the sides
+        run may hold frames queued on its own provisional timeline: those are dropped (their release ticks mean
+        nothing on the new one) and their number returned, so the caller can report them."""
+        with self.lock:
+            dropped = 0
+            for name, lk in list(self.links.items()):
+                n = lk.counters().get("in_flight", 0)
+                if n:
+                    dropped += n
+                    self.links[name] = Link(self.params[name], seed=self._seeds[name])
+            self.start_s = start_s
+            self.tick = None
+            self.dropped_on_start += dropped
+            return dropped
 
     def tick_at(self, now_s: float) -> int:
         """The relay tick of CLOCK_MONOTONIC time ``now_s`` (:func:`relay_tick`; negative before the start)."""
@@ -211,18 +274,21 @@ class Relay:
 
 
 def serve(relay: Relay, take, put, stop, until: float | None = None, clock=time.monotonic,
-          sleep=time.sleep) -> None:
+          sleep=time.sleep, learn=None) -> None:
     """The relay's loop, until ``stop.is_set()`` or CLOCK_MONOTONIC time ``until``: at each grid point
     ``relay.start_s + k * period`` take what arrived (``take() -> {direction: [frames]}``), send it through the
     direction's link at tick ``k`` = :meth:`Relay.tick_at` of the wall clock, and hand what the links release to
     ``put(direction, frame)``. A frame reaching the relay in ``((k - 1) * period, k * period]`` of scenario time is
     thus sent at tick ``k``. After an overrun the loop goes on at the current grid point (the ticks in between
     are skipped, nothing is lost), so its ticks stay on the sides' timeline. Before ``relay.start_s`` it only
-    waits. ``clock`` and ``sleep`` are ``time.monotonic`` and ``time.sleep`` (replaceable in tests)."""
+    waits. ``clock`` and ``sleep`` are ``time.monotonic`` and ``time.sleep`` (replaceable in tests); ``learn(now)``,
+    if given, runs first in every iteration (the relay adopting a start learned from the sides' hellos)."""
     while not stop.is_set():
         now = clock()
         if until is not None and now >= until:
             break
+        if learn is not None:
+            learn(now)
         tick = relay.tick_at(now)
         if tick < 0:      # before scenario time 0: the sides send nothing yet; what arrives waits for tick 0
             sleep(min(0.05, relay.start_s - now))
@@ -296,11 +362,19 @@ def _run(args) -> int:
                   for r in ("master", "slave")}
     hellos = {"master": 0, "slave": 0}
 
+    learned = StartFromHellos()
+    llock = threading.Lock()
+
     def on_hello(sample):
         r = str(sample.key_expr).rsplit("/", 1)[-1]
         if r in hello_pubs:
+            t_rx = time.monotonic()
+            b = sample.payload.to_bytes()
             hellos[r] += 1
-            hello_pubs[r].put(sample.payload.to_bytes())
+            hello_pubs[r].put(b)
+            if args.start_at is None:
+                with llock:
+                    learned.offer(r, b, t_rx)
 
     subs.append(session.declare_subscriber(f"{base}/hello-raw/*", on_hello))
     from link.handshake import alive_key, declare_alive
@@ -325,10 +399,30 @@ def _run(args) -> int:
     t0 = time.monotonic()
     relay.start_s = t0 if args.start_at is None else args.start_at
     n_faults = {n: len(p.faults) for n, p in relay.params.items()}
+    origin = ("--start-at" if args.start_at is not None else
+              "the relay's own start until the sides' start handshake tells it theirs")
     print(f"teleop-link: relaying session {args.session!r} every {args.period_ms:g} ms"
           f"{' (secure)' if args.secure else ''}; control queries on {cfg_key}; scenario time 0 at monotonic "
-          f"{relay.start_s:.6f} s ({relay.start_s - t0:+.3f} s from now); scripted link faults: to_slave "
-          f"{n_faults['to_slave']}, to_master {n_faults['to_master']}", flush=True)
+          f"{relay.start_s:.6f} s ({relay.start_s - t0:+.3f} s from now; {origin}); scripted link faults: "
+          f"to_slave {n_faults['to_slave']}, to_master {n_faults['to_master']}", flush=True)
+    start_info = {"source": "--start-at" if args.start_at is not None else "relay start", "adopted": 0}
+
+    def learn(now: float) -> None:
+        with llock:
+            got = learned.start()
+        if got is None:
+            return
+        t0_sides, role = got
+        if abs(t0_sides - relay.start_s) <= 0.5 * relay.period_s:
+            return
+        if start_info["adopted"] and relay.tick is not None:
+            return      # a start already adopted and data flowing: keep the timeline (a change is reported)
+        dropped = relay.adopt_start(t0_sides)
+        start_info.update(source=f"{role}'s hello", adopted=start_info["adopted"] + 1, monotonic_s=t0_sides,
+                          dropped_in_flight=relay.dropped_on_start)
+        print(f"teleop-link: scenario time 0 from the {role}'s start handshake: monotonic {t0_sides:.6f} s "
+              f"({t0_sides - now:+.3f} s from now); fault windows count from it"
+              + (f"; {dropped} frames queued on the provisional timeline dropped" if dropped else ""), flush=True)
 
     def take() -> dict:
         with ilock:
@@ -338,7 +432,8 @@ def _run(args) -> int:
 
     try:
         serve(relay, take, lambda name, f: pubs[name].put(f), stop,
-              until=None if args.duration_s is None else t0 + args.duration_s)
+              until=None if args.duration_s is None else t0 + args.duration_s,
+              learn=None if args.start_at is not None else learn)
     finally:
         queryable.undeclare()
         for s in subs:
@@ -348,7 +443,8 @@ def _run(args) -> int:
         if alive is not None:
             alive.undeclare()
         session.close()
-        print("teleop-link: " + json.dumps(dict(relay.describe(), hellos_forwarded=hellos)), flush=True)
+        print("teleop-link: " + json.dumps(dict(relay.describe(), hellos_forwarded=hellos, start=start_info,
+                                                hellos_rejected=learned.rejected)), flush=True)
     return 0
 
 

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import json
 import math
+import re
 import sys
 import threading
 import time
@@ -310,9 +311,11 @@ def _relay_last_counters(log: str) -> dict:
 
 @pytest.mark.slow
 def test_real_relay_applies_a_scripted_outage_on_the_sides_timeline(tmp_path):
-    """slave <- relay <- master on loopback, placement relay, a to_slave outage [2.5, 3.5) s: the slave's link
+    """slave <- relay <- master on loopback, placement relay, a to_slave outage [3, 4) s: the slave's link
     age grows past its watchdog and it holds in its safe state during the window, then recovers; the master
-    (to_master untouched) never goes safe; the relay's config is read and changed while it runs."""
+    (to_master untouched) never goes safe; the relay's config is read and changed while it runs. Started as a
+    user (or compose) starts them: no --start-at anywhere; the sides agree on tick 0 in their handshake and the
+    relay learns it from the hellos it forwards, so the fault lands on the sides' timeline."""
     from link.relay import query_config
 
     at_s, dur_s, run_s, wd_ms = 3.0, 1.0, 6.5, 50.0
@@ -329,20 +332,22 @@ direction = "to_slave"
     session = "rl" + uuid.uuid4().hex[:8]
     ep_s, ep_r = f"tcp/127.0.0.1:{ph.free_port()}", f"tcp/127.0.0.1:{ph.free_port()}"
     try:
-        start_at = time.monotonic() + 7.0     # imports, Zenoh, real-time setup of 3 processes: up to 8 s at load 7
-        kw = dict(scenario=scenario, duration_s=run_s, start_at=start_at, watchdog_ms=wd_ms,
-                  extra=("--placement", "relay"))
+        kw = dict(scenario=scenario, duration_s=run_s, watchdog_ms=wd_ms, extra=("--placement", "relay"))
         sp = procs.start_side("slave", tmp_path / "slave", session, listen=ep_s, **kw)
         relay = procs.start([sys.executable, "-m", "link", "--listen", ep_r, "--connect", ep_s, "--scenario",
-                             str(scenario), "--session", session, "--start-at", repr(start_at),
-                             "--duration-s", "120"], log=tmp_path / "relay.log")
+                             str(scenario), "--session", session, "--duration-s", "120"], log=tmp_path / "relay.log")
         time.sleep(0.3)
         mp = procs.start_side("master", tmp_path / "master", session, connect=ep_r, **kw)
-        # the relay's config, read and changed while it runs (before the window: the fault must survive it)
-        t_end = time.monotonic() + 30.0
-        while "teleop-link: relaying" not in (tmp_path / "relay.log").read_text() and time.monotonic() < t_end:
+        # the relay learns tick 0 from the handshake it forwards; then its config is read and changed while it
+        # runs (before the window: the fault must survive it)
+        t_end = time.monotonic() + 60.0
+        learned = re.compile(r"scenario time 0 from the (slave|master)'s start handshake: monotonic ([0-9.]+) s")
+        while not learned.search((tmp_path / "relay.log").read_text()) and time.monotonic() < t_end:
             assert relay.poll() is None, (tmp_path / "relay.log").read_text()
             time.sleep(0.05)
+        got_start = learned.search((tmp_path / "relay.log").read_text())
+        assert got_start, "the relay never learned the sides' tick 0:\n" + (tmp_path / "relay.log").read_text()
+        start_at = float(got_start[2])
         got = query_config(session, (ep_r,), timeout_s=5.0)
         assert [(f["kind"], f["at_s"], f["duration_s"]) for f in got["to_slave"]["faults"]] == [
             ("outage", at_s, dur_s)], got
@@ -361,6 +366,10 @@ direction = "to_slave"
     finally:
         procs.cleanup()
     assert t_changed < at_s, f"the config change came at {t_changed:.2f} s, after the window opened"
+    for side in ("slave", "master"):          # the relay's tick 0 is the sides' (late by a hello's one-way time)
+        t0_side = ph.read_summary(tmp_path / side)["start"]["tick0_monotonic_s"]
+        lo = 0.0 if side == "slave" else -2e-3   # the master's tick 0 is the slave's through its own offset estimate
+        assert lo <= start_at - t0_side < 2e-3, (side, start_at, t0_side)
     relay_log = (tmp_path / "relay.log").read_text()
     dt = 1e-4
     s_rec, m_rec = ph.read_records(tmp_path / "slave"), ph.read_records(tmp_path / "master")
@@ -388,7 +397,8 @@ direction = "to_slave"
         "slave safe exit s": float(back[0]) if back.size else None,
         "master safe in window": float(safe_m[(t_m >= at_s) & (t_m < at_s + dur_s)].mean()),
         "master median age in window ms": float(np.median(m_rec["link/age_ms"][(t_m >= at_s) & (t_m < at_s + dur_s)])),
-        "relay": {n: c.get("counters") for n, c in _relay_last_counters(relay_log).items()},
+        "relay": {n: c.get("counters") for n, c in _relay_last_counters(relay_log).items() if n.startswith("to_")},
+        "relay start": _relay_last_counters(relay_log).get("start"),
     }
     print("measured:", json.dumps(figures))
     # a busy 2-core host stalls the processes now and then for ~0.1 s (seen: 0.14 s of safe state before the
@@ -410,3 +420,45 @@ direction = "to_slave"
     assert 0.5 * n_win <= counters["to_slave"]["counters"]["dropped_outage"] <= 1.05 * n_win, counters
     assert counters["to_master"]["counters"]["dropped_outage"] == 0, counters
     assert math.isclose(counters["to_master"]["delay_ms"], 25.0)
+
+
+# ------------------------------------------------------------------------------ the start, learned from hellos
+def test_start_from_hellos_bounds_the_offset_by_the_quickest_hello_and_prefers_the_slave():
+    from link.handshake import encode_hello
+    from link.relay import StartFromHellos
+
+    est = StartFromHellos()
+    assert est.start() is None
+    offset = 1234.5                        # slave clock - relay clock
+    t0_slave = 5000.0                      # tick 0 on the slave's clock
+    for t_rx, delay in ((10.0, 0.004), (10.05, 0.0002), (10.1, 0.003)):
+        t_tx = t_rx - delay + offset
+        est.offer("slave", encode_hello("slave", 7, t_tx, None, t0_slave, None), t_rx)
+    t0, role = est.start()
+    assert role == "slave"
+    # late by the quickest hello's one-way time (0.2 ms), never early
+    assert t0 - (t0_slave - offset) == pytest.approx(0.0002, abs=1e-9)
+    # the master's announcement (its own clock) is used only without the slave's
+    m = StartFromHellos()
+    m.offer("master", encode_hello("master", 8, 100.0, None, 103.0, None), 50.0)
+    assert m.start() == (pytest.approx(53.0), "master")
+    # bad frames are counted, not raised; a hello on the other role's key is not believed
+    m.offer("slave", b"\x00garbage", 1.0)
+    m.offer("slave", encode_hello("master", 8, 1.0, None, 2.0, None), 1.0)
+    assert m.rejected == 2 and m.start()[1] == "master"
+
+
+def test_adopting_the_sides_start_moves_the_timeline_and_drops_what_was_queued_on_the_old_one():
+    from link.model import LinkParams
+    from link.relay import Relay
+
+    p = LinkParams(dt_s=1e-3, delay_ms=20.0)
+    r = Relay(p, p, 1e-3, seed=3, start_s=100.0)
+    assert r.tick_at(100.0105) == 10
+    assert r.step("to_slave", [b"a", b"b"], 10) == []          # queued for 20 ms on the provisional timeline
+    assert r.adopt_start(102.0) == 2 and r.dropped_on_start == 2
+    assert r.tick is None and r.tick_at(102.0) == 0 and r.tick_at(101.0) < 0
+    assert r.step("to_slave", [b"c"], 0) == []
+    released = [f for k in range(1, 40) for f in r.step("to_slave", [], k)]
+    assert released == [b"c"]                                   # the old frames are gone, the new one arrives
+    assert r.adopt_start(103.0) == 0 and r.dropped_on_start == 2     # nothing in flight: nothing dropped
