@@ -75,14 +75,15 @@ exactly reproducible for a seed and a sequence of inputs; the draws do not depen
 from __future__ import annotations
 
 import dataclasses
-import heapq
 import math
 import random
 from bisect import bisect_right
-from collections import deque
 from typing import Any, Sequence
 
+import numpy as np
+
 from common.params import ConfigError, Params, param
+from link import kernels as K
 
 __all__ = [
     "FAULT_KINDS",
@@ -312,35 +313,83 @@ class LinkParams(Params):
 
 class LinkState:
     """Mutable state of one link direction, owned by the caller: the in-flight queue, the seeded RNG,
-    the Gilbert-Elliott chain state and the counters.
+    the Gilbert-Elliott chain state and the counters, in the arrays the compiled kernels of
+    :mod:`link.kernels` work on (``ls``: int64[LK_LEN], counters, caches in ticks and the Mersenne Twister
+    state; ``lf``: float64[LF_LEN], the probabilities and jitter scale in force; ``ow``: the outage windows in
+    ticks; ``hi``/``hf``: the in-flight queue, a binary heap of rows (release tick, order, payload), grown when
+    full). The random numbers are CPython's ``random.Random(seed).random()`` stream, drawn by
+    :func:`link.kernels.mt_random` bit for bit, in :func:`_ingest`'s order.
 
     Counters (messages): ``sent`` handed to the link, ``dropped_loss`` lost (Bernoulli or Gilbert-Elliott),
     ``dropped_outage`` dropped in an outage window, ``duplicated`` extra copies scheduled, ``delivered``
     released to the receiver (copies included). After the queue drains,
     ``delivered == sent - dropped_loss - dropped_outage + duplicated``.
 
-    ``order`` counts the copies ever scheduled; ``sent`` and ``delivered`` are derived from it so that the
-    hot path updates no counter in the common case. Fields whose names start with ``_`` are caches of the
-    current parameters (in ticks) kept by :func:`step`/:func:`set_params`; do not set them, and do not
-    replace ``rng`` (its bound ``random`` method is cached). ``params`` is the base parameters the state was
-    configured with; ``effective`` the parameters in force now (``params`` with the active faults applied).
+    ``order`` counts the copies ever scheduled; ``sent`` and ``delivered`` are derived from it. ``params`` is
+    the base parameters the state was configured with; ``effective`` the parameters in force now (``params``
+    with the active faults applied). The messages themselves (opaque objects) wait in ``store`` by order;
+    a caller with fixed-size payloads (the node) keeps them in the queue's payload columns instead
+    (``n_int``/``n_float`` columns, ``store`` unused).
     """
 
-    __slots__ = (
-        "rng", "params", "queue", "fifo", "order", "last_release", "ge_bad",
-        "dropped_loss", "dropped_outage", "duplicated",
-        "_delay", "_jit", "_jit_exp", "_loss", "_ge_on", "_ge_pgb", "_ge_pbg", "_ge_lg", "_ge_lb", "_dup",
-        "_o_first", "_o_end", "_plain", "_cfg", "_edges", "_f_next", "effective",
-    )
+    __slots__ = ("params", "effective", "ls", "lf", "ow", "hi", "hf", "sch", "out_i", "out_f", "store",
+                 "_edges", "_in_i", "_in_f")
 
-    rng: random.Random
-    params: LinkParams
-    queue: Any  # deque (fifo) or list used as a heap; items are (release_tick, order, message)
+    def __init__(self, n_int: int = 0, n_float: int = 0, capacity: int = 64, ls=None) -> None:
+        self.ls = np.zeros(K.LK_LEN, np.int64) if ls is None else ls
+        self.lf = np.zeros(K.LF_LEN)
+        self.ow = np.zeros((1, 2), np.int64)
+        self.hi = np.zeros((capacity, K.H_PAY + n_int), np.int64)
+        self.hf = np.zeros((capacity, n_float))
+        self.sch = np.zeros((capacity, 2), np.int64)
+        self.out_i = np.zeros((capacity, K.H_PAY + n_int), np.int64)
+        self.out_f = np.zeros((capacity, n_float))
+        self._in_i = np.zeros((capacity, n_int), np.int64)
+        self._in_f = np.zeros((capacity, n_float))
+        self.store: dict[int, Any] = {}
+        self.params = None  # type: ignore[assignment]
+        self.effective = None  # type: ignore[assignment]
+
+    def grow(self, need: int) -> None:
+        """Room for at least ``need`` queued messages (and as many inputs and outputs at a time)."""
+        cap = self.hi.shape[0]
+        while cap < need:
+            cap *= 2
+        n = int(self.ls[K.LK_N])
+        for name in ("hi", "hf", "out_i", "out_f", "sch", "_in_i", "_in_f"):
+            old = getattr(self, name)
+            new = np.zeros((cap, old.shape[1]), old.dtype)
+            new[:n] = old[:n] if name in ("hi", "hf") else 0
+            setattr(self, name, new)
+
+    @property
+    def order(self) -> int:
+        return int(self.ls[K.LK_ORDER])
+
+    @property
+    def dropped_loss(self) -> int:
+        return int(self.ls[K.LK_DLOSS])
+
+    @property
+    def dropped_outage(self) -> int:
+        return int(self.ls[K.LK_DOUT])
+
+    @property
+    def duplicated(self) -> int:
+        return int(self.ls[K.LK_DUPD])
+
+    @property
+    def ge_bad(self) -> bool:
+        return bool(self.ls[K.LK_GEBAD])
+
+    @property
+    def fifo(self) -> bool:
+        return bool(self.ls[K.LK_FIFO])
 
     @property
     def in_flight(self) -> int:
         """Number of messages scheduled but not yet released."""
-        return len(self.queue)
+        return int(self.ls[K.LK_N])
 
     @property
     def sent(self) -> int:
@@ -350,33 +399,42 @@ class LinkState:
     @property
     def delivered(self) -> int:
         """Messages released to the receiver, copies included (derived: scheduled minus in flight)."""
-        return self.order - len(self.queue)
+        return self.order - self.in_flight
+
+    def random(self) -> float:
+        """The next number of the state's random stream (CPython's ``random.random()`` for the seed)."""
+        return K.mt_random(self.ls[K.LK_MT:])
 
     def counters(self) -> dict[str, int]:
         """The counters as a dict (plus ``in_flight``)."""
         return {"sent": self.sent, "dropped_loss": self.dropped_loss, "dropped_outage": self.dropped_outage,
-                "duplicated": self.duplicated, "delivered": self.delivered, "in_flight": len(self.queue)}
+                "duplicated": self.duplicated, "delivered": self.delivered, "in_flight": self.in_flight}
 
 
-def init_state(params: LinkParams, seed: int = 0) -> LinkState:
-    """A fresh state for ``params`` with an RNG seeded by ``seed`` (an int): empty queue, zero counters,
-    Gilbert-Elliott chain drawn from its stationary distribution (if the chain is configured)."""
+def seed_state(ls: np.ndarray, seed: int) -> None:
+    """Put CPython's ``random.Random(seed)`` Mersenne Twister state into ``ls``'s random-number slots."""
     if isinstance(seed, bool) or not isinstance(seed, int):
         raise ConfigError(f"link seed: expected an integer, got {seed!r}")
-    s = LinkState()
-    s.rng = random.Random(seed)
-    s.queue = deque()
-    s.fifo = True
-    s.order = 0
-    s.last_release = -1
-    s.ge_bad = False
-    s.dropped_loss = s.dropped_outage = s.duplicated = 0
-    s.params = None  # type: ignore[assignment]
+    ls[K.LK_MT:K.LK_MT + K.MT_LEN] = random.Random(seed).getstate()[1]
+
+
+def init_state(params: LinkParams, seed: int = 0, n_int: int = 0, n_float: int = 0, ls=None) -> LinkState:
+    """A fresh state for ``params`` with an RNG seeded by ``seed`` (an int): empty queue, zero counters,
+    Gilbert-Elliott chain drawn from its stationary distribution (if the chain is configured). ``n_int`` /
+    ``n_float``: payload columns of the queue (0: opaque messages kept in ``store``); ``ls``: an int64 array
+    of ``LK_LEN`` to hold the state in (a view into a caller's state, e.g. the node's)."""
+    if isinstance(seed, bool) or not isinstance(seed, int):
+        raise ConfigError(f"link seed: expected an integer, got {seed!r}")
+    s = LinkState(n_int, n_float, ls=ls)
+    s.ls[:] = 0
+    seed_state(s.ls, seed)
+    s.ls[K.LK_LAST] = -1
+    s.ls[K.LK_FIFO] = 1
     _configure(s, params)
     if params.ge_configured:
         total = params.ge_good_to_bad_prob + params.ge_bad_to_good_prob
         pi_bad = params.ge_good_to_bad_prob / total if total > 0.0 else 0.0
-        s.ge_bad = s.rng.random() < pi_bad
+        s.ls[K.LK_GEBAD] = s.random() < pi_bad
     return s
 
 
@@ -387,10 +445,10 @@ def _configure(s: LinkState, p: LinkParams) -> None:
         raise ConfigError(f"link parameters: expected LinkParams, got {type(p).__name__}")
     s.params = p
     spans = p.outage_ticks
-    s._o_first = [a for a, _ in spans]
-    s._o_end = [b for _, b in spans]
+    s.ow = np.array(spans if spans else [(0, 0)], np.int64).reshape(-1, 2)
+    s.ls[K.LK_NOUT] = len(spans)
     s._edges = p.fault_edges
-    s._f_next = s._edges[0] if s._edges else _NEVER
+    s.ls[K.LK_FNEXT] = s._edges[0] if s._edges else _NEVER
     _apply(s, p)
 
 
@@ -398,7 +456,7 @@ def _advance_faults(s: LinkState, tick: int) -> None:
     """At or past a fault edge: adopt the parameters in force at ``tick`` and find the next edge."""
     edges = s._edges
     i = bisect_right(edges, tick)
-    s._f_next = edges[i] if i < len(edges) else _NEVER
+    s.ls[K.LK_FNEXT] = edges[i] if i < len(edges) else _NEVER
     eff = s.params.at_tick(tick)
     old = s.effective
     if eff == old:
@@ -409,33 +467,30 @@ def _advance_faults(s: LinkState, tick: int) -> None:
     if ge_new != ge_old and eff.ge_configured:
         # a burst-loss window opens (or changes): start its chain from its stationary distribution
         total = eff.ge_good_to_bad_prob + eff.ge_bad_to_good_prob
-        s.ge_bad = s.rng.random() < (eff.ge_good_to_bad_prob / total if total > 0.0 else 0.0)
+        s.ls[K.LK_GEBAD] = s.random() < (eff.ge_good_to_bad_prob / total if total > 0.0 else 0.0)
 
 
 def _apply(s: LinkState, p: LinkParams) -> None:
-    """Fill the state's caches from the parameters in force ``p`` (outage windows are the base's)."""
+    """Fill the state's caches from the parameters in force ``p`` (outage windows are the base's). The queue
+    is one heap ordered by (release tick, order) whichever the ordering rule: without reordering its rows are
+    already in that order, so it releases exactly as a FIFO would."""
     s.effective = p
-    s._delay = p.delay_ticks
-    s._jit = p.jitter_ticks
-    s._jit_exp = p.jitter_dist == "exponential"
-    s._loss = p.loss_prob
-    s._ge_on = p.ge_configured
-    if not s._ge_on:
-        s.ge_bad = False  # an unconfigured chain rests in the good state
-    s._ge_pgb = p.ge_good_to_bad_prob
-    s._ge_pbg = p.ge_bad_to_good_prob
-    s._ge_lg = p.ge_loss_good_prob
-    s._ge_lb = p.ge_loss_bad_prob
-    s._dup = p.duplicate_prob
-    s._cfg = (s.rng.random, s._loss, s._dup, s._jit, s._jit_exp, s._ge_on)
-    s._plain = not (s._jit > 0.0 or s._loss > 0.0 or s._ge_on or s._dup > 0.0)  # delay (and outages) only
-    want_fifo = not p.reorder
-    if want_fifo != s.fifo:
-        if want_fifo:
-            s.queue = deque(sorted(s.queue))
-        else:
-            s.queue = list(s.queue)  # a deque in release order is already a valid heap
-        s.fifo = want_fifo
+    ls, lf = s.ls, s.lf
+    ls[K.LK_DELAY] = p.delay_ticks
+    lf[K.LF_JIT] = p.jitter_ticks
+    ls[K.LK_JITEXP] = p.jitter_dist == "exponential"
+    lf[K.LF_LOSS] = p.loss_prob
+    ge_on = p.ge_configured
+    ls[K.LK_GEON] = ge_on
+    if not ge_on:
+        ls[K.LK_GEBAD] = 0  # an unconfigured chain rests in the good state
+    lf[K.LF_PGB] = p.ge_good_to_bad_prob
+    lf[K.LF_PBG] = p.ge_bad_to_good_prob
+    lf[K.LF_LG] = p.ge_loss_good_prob
+    lf[K.LF_LB] = p.ge_loss_bad_prob
+    lf[K.LF_DUP] = p.duplicate_prob
+    ls[K.LK_PLAIN] = not (p.jitter_ticks > 0.0 or p.loss_prob > 0.0 or ge_on or p.duplicate_prob > 0.0)
+    ls[K.LK_FIFO] = not p.reorder
 
 
 def set_params(target: "LinkState | Link", new_params: LinkParams) -> "LinkState | Link":
@@ -452,99 +507,38 @@ def set_params(target: "LinkState | Link", new_params: LinkParams) -> "LinkState
     return target
 
 
-def _ingest(s: LinkState, messages: Sequence[Any], tick: int) -> None:
-    """Apply outage, loss, duplication and jitter to the messages sent at ``tick`` and queue the survivors.
+_NO_MESSAGES: tuple = ()
 
-    Random numbers are drawn per message in a fixed order: Gilbert-Elliott loss then transition (if the chain
-    is configured), Bernoulli loss (if ``loss_prob > 0``), duplication (if ``duplicate_prob > 0``), then one
-    jitter draw per scheduled copy (if ``jitter_ms > 0``).
-    """
-    first = s._o_first
-    if first:
-        i = bisect_right(first, tick) - 1
-        if i >= 0 and tick < s._o_end[i]:
-            s.dropped_outage += len(messages)
-            return
-    release = tick + 1 + s._delay
-    q = s.queue
-    fifo = s.fifo
-    order = s.order
-    last = s.last_release
-    if s._plain:
-        if fifo:
-            if release < last:
-                release = last  # only after a run-time delay decrease
-            for m in messages:
-                q.append((release, order, m))
-                order += 1
-            last = release
+
+def _step(s: LinkState, messages_in: Sequence[Any], tick: int) -> list:
+    """Send the opaque ``messages_in`` at ``tick`` through the kernel and return those released at ``tick``.
+
+    Random numbers are drawn per message in a fixed order (:func:`link.kernels.lk_ingest`): Gilbert-Elliott
+    loss then transition (if the chain is configured), Bernoulli loss (if ``loss_prob > 0``), duplication (if
+    ``duplicate_prob > 0``), then one jitter draw per scheduled copy (if ``jitter_ms > 0``)."""
+    n_in = len(messages_in) if messages_in else 0
+    ls = s.ls
+    while True:
+        r = K.lk_step(ls, s.lf, s.ow, s.hi, s.hf, s._in_i, s._in_f, n_in, tick, s.sch, s.out_i, s.out_f)
+        if r >= 0:
+            break
+        if r == -1:
+            _advance_faults(s, tick)
         else:
-            for m in messages:
-                heapq.heappush(q, (release, order, m))
-                order += 1
-            if release > last:
-                last = release
-        s.order = order
-        s.last_release = last
-        return
-    rand, loss, dup, jit, jit_exp, ge_on = s._cfg
-    for m in messages:
-        if ge_on:
-            bad = s.ge_bad
-            lost = rand() < (s._ge_lb if bad else s._ge_lg)
-            if bad:
-                if rand() < s._ge_pbg:
-                    s.ge_bad = False
-            elif rand() < s._ge_pgb:
-                s.ge_bad = True
-            if lost:
-                s.dropped_loss += 1
-                continue
-        if loss and rand() < loss:
-            s.dropped_loss += 1
-            continue
-        copies = 1
-        if dup and rand() < dup:
-            copies = 2
-            s.duplicated += 1
-        while copies:
-            copies -= 1
-            r = release
-            if jit:
-                if jit_exp:
-                    r += int(-jit * math.log(1.0 - rand()) + 0.5 + _TICK_EPS)
-                else:
-                    r += int(jit * rand() + 0.5 + _TICK_EPS)
-            if fifo:
-                if r < last:
-                    r = last
-                else:
-                    last = r
-                q.append((r, order, m))
-            else:
-                if r > last:
-                    last = r
-                heapq.heappush(q, (r, order, m))
-            order += 1
-    s.order = order
-    s.last_release = last
-
-
-def _release(s: LinkState, tick: int) -> list:
-    """Pop every queued message whose release tick is <= ``tick``, in release order (queue known non-empty
-    with a due head)."""
-    q = s.queue
-    if s.fifo:
-        pop = q.popleft
-        out = [pop()[2]]
-        while q and q[0][0] <= tick:
-            out.append(pop()[2])
-    else:
-        pop = heapq.heappop
-        out = [pop(q)[2]]
-        while q and q[0][0] <= tick:
-            out.append(pop(q)[2])
-    return out
+            s.grow(int(ls[K.LK_N]) + 2 * n_in)
+    if n_in:
+        store, sch = s.store, s.sch
+        for m in range(n_in):
+            o, c = sch[m]
+            if c:
+                msg = messages_in[m]
+                store[int(o)] = msg
+                if c == 2:
+                    store[int(o) + 1] = msg
+    if r == 0:
+        return []
+    pop = s.store.pop
+    return [pop(o) for o in s.out_i[:r, K.H_ORD].tolist()]
 
 
 def step(params: LinkParams, state: LinkState, messages_in: Sequence[Any], tick: int) -> tuple[LinkState, list]:
@@ -559,14 +553,7 @@ def step(params: LinkParams, state: LinkState, messages_in: Sequence[Any], tick:
     """
     if params is not state.params:
         _configure(state, params)
-    if tick >= state._f_next:
-        _advance_faults(state, tick)
-    if messages_in:
-        _ingest(state, messages_in, tick)
-    q = state.queue
-    if q and q[0][0] <= tick:
-        return state, _release(state, tick)
-    return state, []
+    return state, _step(state, messages_in, tick)
 
 
 class Link:
@@ -588,14 +575,7 @@ class Link:
         s = self.state
         if self.params is not s.params:
             _configure(s, self.params)
-        if tick >= s._f_next:
-            _advance_faults(s, tick)
-        if messages_in:
-            _ingest(s, messages_in, tick)
-        q = s.queue
-        if q and q[0][0] <= tick:
-            return _release(s, tick)
-        return []
+        return _step(s, messages_in, tick)
 
     def set_params(self, new_params: LinkParams) -> None:
         """Change the impairments live, keeping in-flight messages (see :func:`set_params`)."""
@@ -623,12 +603,12 @@ class Link:
 
     @property
     def in_flight(self) -> int:
-        return len(self.state.queue)
+        return self.state.in_flight
 
     @property
     def delay_ticks(self) -> int:
         """The constant one-way delay in force now (ticks), delay faults included."""
-        return self.state._delay
+        return int(self.state.ls[K.LK_DELAY])
 
     @property
     def effective(self) -> LinkParams:
