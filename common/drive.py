@@ -32,6 +32,9 @@ from __future__ import annotations
 
 import dataclasses
 
+import numpy as np
+
+from common.jit import kernel
 from common.params import Params, param
 
 ON_TIMEOUT = ("brake", "coast", "hold")
@@ -58,6 +61,60 @@ class DriveParams(Params):
         return max(1, int(round(self.command_timeout_ms * 1e-3 / dt_s)))
 
 
+#: P layout of a :class:`Drive` (``Drive.P``) and S layout (``Drive.S``)
+DR_TIMEOUT, DR_ON_TIMEOUT, DR_R, DR_HAS_EMF, DR_EMF, DR_LIMIT = range(6)
+DR_P_SIZE = 6
+DR_U_CMD, DR_STALE, DR_LAST, DR_TIMEOUTS, DR_ACTED, DR_RESTARTS = range(6)   # DR_LAST < 0: no step yet
+DR_S_SIZE = 6
+ON_BRAKE, ON_COAST, ON_HOLD = range(3)
+
+
+@kernel
+def stale_output_k(on_timeout, brake_r, held, stale_ticks, timeout_ticks, velocity, has_emf, emf, limit):
+    """The input the drive applies on a tick without a fresh command (:func:`stale_output`)."""
+    if stale_ticks <= timeout_ticks or on_timeout == ON_HOLD:
+        return held
+    if on_timeout == ON_COAST or not has_emf:
+        return 0.0
+    i = -emf * velocity / brake_r
+    return limit if i > limit else (-limit if i < -limit else i)
+
+
+@kernel
+def drive_stale(p, s, velocity):
+    """One missed tick: the input to apply (held, or braking/coasting once the watchdog fired)."""
+    s[DR_STALE] += 1.0
+    held = s[DR_U_CMD]
+    u = stale_output_k(int(p[DR_ON_TIMEOUT]), p[DR_R], held, s[DR_STALE], p[DR_TIMEOUT], velocity,
+                       p[DR_HAS_EMF] != 0.0, p[DR_EMF], p[DR_LIMIT])
+    if u != held:
+        s[DR_ACTED] += 1.0
+        if s[DR_STALE] == p[DR_TIMEOUT] + 1.0:
+            s[DR_TIMEOUTS] += 1.0
+    return u
+
+
+@kernel
+def drive_brake(p, s, velocity):
+    """A tick on which the side runs no law: the drive acts as if its watchdog had fired."""
+    s[DR_STALE] = max(s[DR_STALE], p[DR_TIMEOUT]) + 1.0
+    held = s[DR_U_CMD]
+    u = stale_output_k(int(p[DR_ON_TIMEOUT]), p[DR_R], held, s[DR_STALE], p[DR_TIMEOUT], velocity,
+                       p[DR_HAS_EMF] != 0.0, p[DR_EMF], p[DR_LIMIT])
+    if u != held:
+        s[DR_ACTED] += 1.0
+    return u
+
+
+@kernel
+def drive_resume(s, tick):
+    """Ticks since the last law step (1 normally); the law resumes from its own last command."""
+    last = s[DR_LAST]
+    n = 1 if last < 0.0 else max(1, tick - int(last))
+    s[DR_LAST], s[DR_STALE] = float(tick), 0.0
+    return n
+
+
 def stale_output(p: DriveParams, held: float, stale_ticks: int, timeout_ticks: int, velocity: float,
                  back_emf_constant: float | None, limit: float) -> float:
     """The input the drive applies on a tick without a fresh command.
@@ -67,12 +124,13 @@ def stale_output(p: DriveParams, held: float, stale_ticks: int, timeout_ticks: i
     ``back_emf_constant``: K_t in N·m/A = V·s/rad for a DC motor, None for a voltage-driven device (PEA);
     ``limit``: the drive's current (or voltage) limit, |output| <= limit.
     """
-    if stale_ticks <= timeout_ticks or p.on_timeout == "hold":
-        return held
-    if p.on_timeout == "coast" or back_emf_constant is None:
-        return 0.0
-    i = -back_emf_constant * velocity / p.brake_resistance_ohm
-    return limit if i > limit else (-limit if i < -limit else i)
+    return float(stale_output_k(ON_TIMEOUT.index(p.on_timeout), p.brake_resistance_ohm, float(held),
+                                float(stale_ticks), float(timeout_ticks), float(velocity),
+                                back_emf_constant is not None, float(back_emf_constant or 0.0), float(limit)))
+
+
+def _field(i, conv):
+    return property(lambda self: conv(self.S[i]), lambda self, val: self.S.__setitem__(i, val))
 
 
 class Drive:
@@ -80,6 +138,9 @@ class Drive:
 
     ``command(u)`` records a fresh command (a law step); ``stale(velocity)`` is one missed tick and returns the
     input to apply (:func:`stale_output`); ``resume(tick)`` is called by the law's next step (see there).
+    Parameters are packed in ``P`` and the state lives in the float64 array ``S`` (``DR_*``); the attributes
+    are views of it, and the compiled side steps use :func:`drive_stale`, :func:`drive_brake`,
+    :func:`drive_resume` on the same arrays.
 
     After a short gap the law resumes from its own last command: its ``u`` accumulates the proportional and
     integral action (``u_k = u_{k-1} + ...``). Measured in lockstep (30 % of the slave's ticks missed in runs
@@ -92,49 +153,48 @@ class Drive:
     law restarts from a fresh state only once the loop keeps time again (``restarts``).
     """
 
-    __slots__ = ("p", "timeout_ticks", "back_emf", "limit", "u_cmd", "stale_ticks", "last_step_tick", "timeouts",
-                 "acted_ticks", "restarts")
+    __slots__ = ("p", "timeout_ticks", "back_emf", "limit", "P", "S")
 
-    def __init__(self, p: DriveParams, dt_s: float, back_emf_constant: float | None, limit: float):
+    def __init__(self, p: DriveParams, dt_s: float, back_emf_constant: float | None, limit: float,
+                 S: np.ndarray | None = None):
         self.p = p
         self.timeout_ticks = p.timeout_ticks(dt_s)
         self.back_emf = back_emf_constant
         self.limit = limit
-        self.u_cmd = 0.0
-        self.stale_ticks = 0
-        self.last_step_tick: int | None = None
-        self.timeouts = 0          # times the command watchdog fired
-        self.acted_ticks = 0       # held ticks on which the drive braked or coasted instead of holding
-        self.restarts = 0          # law restarts after an overload safe state
+        self.P = np.array([self.timeout_ticks, ON_TIMEOUT.index(p.on_timeout), p.brake_resistance_ohm,
+                           back_emf_constant is not None, back_emf_constant or 0.0, limit], dtype=float)
+        self.S = np.zeros(DR_S_SIZE) if S is None else S
+        self.S[:] = 0.0
+        self.S[DR_LAST] = -1.0
+
+    u_cmd = _field(DR_U_CMD, float)
+    stale_ticks = _field(DR_STALE, int)
+    timeouts = _field(DR_TIMEOUTS, int)          # times the command watchdog fired
+    acted_ticks = _field(DR_ACTED, int)          # held ticks on which the drive braked or coasted instead of holding
+    restarts = _field(DR_RESTARTS, int)          # law restarts after an overload safe state
+
+    @property
+    def last_step_tick(self) -> int | None:
+        return None if self.S[DR_LAST] < 0.0 else int(self.S[DR_LAST])
+
+    @last_step_tick.setter
+    def last_step_tick(self, tick: int | None) -> None:
+        self.S[DR_LAST] = -1.0 if tick is None else float(tick)
 
     def command(self, u: float) -> None:
-        self.u_cmd = u
+        self.S[DR_U_CMD] = u
 
     def stale(self, velocity: float) -> float:
-        self.stale_ticks += 1
-        u = stale_output(self.p, self.u_cmd, self.stale_ticks, self.timeout_ticks, velocity, self.back_emf,
-                         self.limit)
-        if u != self.u_cmd:
-            self.acted_ticks += 1
-            if self.stale_ticks == self.timeout_ticks + 1:
-                self.timeouts += 1
-        return u
+        return float(drive_stale(self.P, self.S, float(velocity)))
 
     def brake(self, velocity: float) -> float:
         """A tick on which the side runs no law (its node is in the overload safe state): the drive acts as if
         its watchdog had fired (brakes or coasts; with ``hold`` it holds the last command)."""
-        self.stale_ticks = max(self.stale_ticks, self.timeout_ticks) + 1
-        u = stale_output(self.p, self.u_cmd, self.stale_ticks, self.timeout_ticks, velocity, self.back_emf,
-                         self.limit)
-        if u != self.u_cmd:
-            self.acted_ticks += 1
-        return u
+        return float(drive_brake(self.P, self.S, float(velocity)))
 
     def resume(self, tick: int) -> int:
         """Ticks since the last law step (1 normally); the law resumes from its own last command."""
-        n = 1 if self.last_step_tick is None else max(1, tick - self.last_step_tick)
-        self.last_step_tick, self.stale_ticks = tick, 0
-        return n
+        return int(drive_resume(self.S, int(tick)))
 
     def summary(self) -> dict:
         return {"command_timeout_ms": self.p.command_timeout_ms, "on_timeout": self.p.on_timeout,

@@ -6,18 +6,22 @@
 * The wall itself (unilateral spring-damper, eqs. 3.4-3.6) is stepped inside the plant (see
   :mod:`common.plants`) so that contact is integrated exactly; :class:`WallParams` says where it is and how it
   moves (a moving obstacle is a wall whose position follows a trajectory).
+* Compiled sides evaluate walls and the hand's intent themselves: :func:`pack_trajectory` packs a trajectory
+  (kind code, constants, keyframes) into a float64 array, :func:`trajectory_eval` is the one implementation
+  (``evaluate`` calls it).
 * :class:`HandParams`: the operator's hand as a spring-damper pulling the master toward the hand's intended
   trajectory, ``f_hand = K_h (x_h - x) + b_h (v_h - v)``; also stepped exactly inside the master's plant.
 """
 
 from __future__ import annotations
 
-import bisect
 import dataclasses
+import functools
 import math
 
 import numpy as np
 
+from common.jit import kernel
 from common.params import ConfigError, Params, param
 
 KINDS = ("constant", "step", "sine", "square", "triangle", "keyframes")
@@ -45,39 +49,79 @@ class Trajectory(Params):
                 raise ConfigError("Trajectory.times_s: keyframe times must be strictly increasing")
 
 
-def evaluate(tr: Trajectory, t: float) -> tuple[float, float]:
-    """Value and time derivative of the trajectory at time ``t`` (s)."""
-    k = tr.kind
-    if k == "constant":
-        return tr.offset, 0.0
-    if k == "step":
-        return (tr.offset + tr.amplitude if t >= tr.start_s else tr.offset), 0.0
-    if k == "keyframes":
-        ts, vs = tr.times_s, tr.values
+#: packed trajectory (:func:`pack_trajectory`): kind code, the waveform's constants, the keyframe count, then
+#: the keyframe times and values
+TR_KIND, TR_OFFSET, TR_AMP, TR_FREQ, TR_PHASE, TR_START, TR_NK = range(7)
+TR_KEYS = 7
+K_CONSTANT, K_STEP, K_SINE, K_SQUARE, K_TRIANGLE, K_KEYFRAMES = range(6)
+
+
+def pack_trajectory(tr: Trajectory) -> np.ndarray:
+    """The trajectory as a float64 array the compiled :func:`trajectory_eval` reads."""
+    nk = len(tr.times_s)
+    out = np.zeros(TR_KEYS + 2 * nk)
+    out[:TR_KEYS] = (KINDS.index(tr.kind), tr.offset, tr.amplitude, tr.frequency_hz, tr.phase_rad, tr.start_s, nk)
+    out[TR_KEYS:TR_KEYS + nk] = tr.times_s
+    out[TR_KEYS + nk:] = tr.values
+    return out
+
+
+@kernel
+def trajectory_eval(tr, t):
+    """Value and time derivative of the packed trajectory ``tr`` at time ``t`` (s)."""
+    k = int(tr[TR_KIND])
+    off, amp = tr[TR_OFFSET], tr[TR_AMP]
+    if k == K_CONSTANT:
+        return off, 0.0
+    if k == K_STEP:
+        return (off + amp if t >= tr[TR_START] else off), 0.0
+    if k == K_KEYFRAMES:
+        nk = int(tr[TR_NK])
+        ts = tr[TR_KEYS:TR_KEYS + nk]
+        vs = tr[TR_KEYS + nk:TR_KEYS + 2 * nk]
         if t <= ts[0]:
-            return vs[0] + tr.offset, 0.0
-        if t >= ts[-1]:
-            return vs[-1] + tr.offset, 0.0
-        i = bisect.bisect_right(ts, t) - 1
+            return vs[0] + off, 0.0
+        if t >= ts[nk - 1]:
+            return vs[nk - 1] + off, 0.0
+        lo, hi = 0, nk          # bisect_right(ts, t) - 1
+        while lo < hi:
+            mid = (lo + hi) // 2
+            if t < ts[mid]:
+                hi = mid
+            else:
+                lo = mid + 1
+        i = lo - 1
         slope = (vs[i + 1] - vs[i]) / (ts[i + 1] - ts[i])
-        return tr.offset + vs[i] + slope * (t - ts[i]), slope
-    if t < tr.start_s:
-        base = 0.0 if k != "sine" else math.sin(tr.phase_rad)
-        return tr.offset + tr.amplitude * base, 0.0
-    tt = t - tr.start_s
-    w = 2.0 * math.pi * tr.frequency_hz
-    if k == "sine":
-        return (tr.offset + tr.amplitude * math.sin(w * tt + tr.phase_rad),
-                tr.amplitude * w * math.cos(w * tt + tr.phase_rad))
-    frac = (tt * tr.frequency_hz + tr.phase_rad / (2 * math.pi)) % 1.0
-    if k == "square":
-        return tr.offset + (tr.amplitude if frac < 0.5 else -tr.amplitude), 0.0
+        return off + vs[i] + slope * (t - ts[i]), slope
+    phase = tr[TR_PHASE]
+    if t < tr[TR_START]:
+        base = 0.0 if k != K_SINE else math.sin(phase)
+        return off + amp * base, 0.0
+    tt = t - tr[TR_START]
+    f = tr[TR_FREQ]
+    w = 2.0 * math.pi * f
+    if k == K_SINE:
+        return off + amp * math.sin(w * tt + phase), amp * w * math.cos(w * tt + phase)
+    frac = (tt * f + phase / (2.0 * math.pi)) % 1.0
+    if k == K_SQUARE:
+        return off + (amp if frac < 0.5 else -amp), 0.0
     # triangle: starts at 0 rising to +A at 1/4, -A at 3/4
     if frac < 0.25:
-        return tr.offset + tr.amplitude * 4 * frac, 4 * tr.amplitude * tr.frequency_hz
+        return off + amp * 4.0 * frac, 4.0 * amp * f
     if frac < 0.75:
-        return tr.offset + tr.amplitude * (2 - 4 * frac), -4 * tr.amplitude * tr.frequency_hz
-    return tr.offset + tr.amplitude * (4 * frac - 4), 4 * tr.amplitude * tr.frequency_hz
+        return off + amp * (2.0 - 4.0 * frac), -4.0 * amp * f
+    return off + amp * (4.0 * frac - 4.0), 4.0 * amp * f
+
+
+@functools.lru_cache(maxsize=256)
+def _packed(tr: Trajectory) -> np.ndarray:
+    return pack_trajectory(tr)
+
+
+def evaluate(tr: Trajectory, t: float) -> tuple[float, float]:
+    """Value and time derivative of the trajectory at time ``t`` (s): :func:`trajectory_eval`."""
+    x, v = trajectory_eval(_packed(tr), float(t))
+    return float(x), float(v)
 
 
 def evaluate_array(tr: Trajectory, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -24,6 +24,7 @@ import math
 
 import numpy as np
 
+from common.jit import kernel
 from common.params import ConfigError, Params, param
 from common.smc import lowpass_coeff
 
@@ -39,26 +40,60 @@ class ObserverParams(Params):
     torque_constant_nm_per_a: float | None = param(None, unit="N·m/A", help="nominal K_t (default: the plant's)")
 
 
-class ObserverState:
-    __slots__ = ("q1", "q2", "i1", "i2", "y1", "y2", "n")
+#: P layout of a :class:`ForceObserver` and S layout of an :class:`ObserverState`
+FO_J, FO_KM, FO_KT, FO_A, FO_INV_DT2, FO_INV_2DT = range(6)
+FO_P_SIZE = 6
+FO_Q1, FO_Q2, FO_I1, FO_I2, FO_Y1, FO_Y2, FO_N = range(7)
+FO_S_SIZE = 7
 
-    def __init__(self, q0: float = 0.0):
-        self.q1 = q0
-        self.q2 = q0
-        self.i1 = 0.0
-        self.i2 = 0.0
-        self.y1 = 0.0
-        self.y2 = 0.0
-        self.n = 0
+
+@kernel
+def force_observer_step(p, s, q, i_prev):
+    """(3.34) the raw external torque from the motion equation at k-1, (3.35) its second-order low-pass;
+    returns the force on the environment ``-tau_ext``."""
+    raw = (p[FO_J] * (q - 2.0 * s[FO_Q1] + s[FO_Q2]) * p[FO_INV_DT2] + p[FO_KM] * (q - s[FO_Q2]) * p[FO_INV_2DT]
+           - p[FO_KT] * 0.5 * (i_prev + s[FO_I1]))                                           # (3.34)
+    if s[FO_N] < 2:  # the second difference needs two past samples
+        raw = 0.0
+        s[FO_N] += 1.0
+    a = p[FO_A]
+    y1 = a * s[FO_Y1] + (1.0 - a) * raw                                                      # (3.35)
+    y2 = a * s[FO_Y2] + (1.0 - a) * y1
+    if -1e-280 < y1 < 1e-280:
+        y1 = 0.0
+    if -1e-280 < y2 < 1e-280:
+        y2 = 0.0
+    s[FO_Q2], s[FO_Q1] = s[FO_Q1], q
+    s[FO_I2], s[FO_I1] = s[FO_I1], i_prev
+    s[FO_Y1], s[FO_Y2] = y1, y2
+    return -y2
+
+
+def _field(i, conv=float):
+    return property(lambda self: conv(self.s[i]), lambda self, val: self.s.__setitem__(i, val))
+
+
+class ObserverState:
+    """The observer's past samples and filter states: views of the float64 array ``s`` (``FO_*``)."""
+
+    __slots__ = ("s",)
+
+    def __init__(self, q0: float = 0.0, s: np.ndarray | None = None):
+        self.s = np.zeros(FO_S_SIZE) if s is None else s
+        self.s[:] = 0.0
+        self.s[FO_Q1] = self.s[FO_Q2] = q0
+
+    q1, q2, i1, i2, y1, y2 = (_field(i) for i in range(6))
+    n = _field(FO_N, int)
 
 
 class ForceObserver:
-    """``step(state, q_measured, i_applied_prev) -> F_env_hat``.
+    """``step(state, q_measured, i_applied_prev) -> F_env_hat`` (the compiled :func:`force_observer_step`).
 
     ``i_applied_prev`` is the current that was applied over the step that just ended (``i_{k-1}``).
     """
 
-    __slots__ = ("J", "Km", "Kt", "dt", "a", "inv_dt2", "inv_2dt")
+    __slots__ = ("J", "Km", "Kt", "dt", "a", "inv_dt2", "inv_2dt", "P")
 
     def __init__(self, p: ObserverParams, inertia_kgm2: float, viscous_nms_per_rad: float,
                  torque_constant_nm_per_a: float, dt_s: float):
@@ -71,24 +106,10 @@ class ForceObserver:
         self.a = math.exp(-p.cutoff_rad_s * dt_s)
         self.inv_dt2 = 1.0 / (dt_s * dt_s)
         self.inv_2dt = 0.5 / dt_s
+        self.P = np.array([self.J, self.Km, self.Kt, self.a, self.inv_dt2, self.inv_2dt], dtype=float)
 
     def step(self, st: ObserverState, q: float, i_prev: float) -> float:
-        raw = (self.J * (q - 2.0 * st.q1 + st.q2) * self.inv_dt2 + self.Km * (q - st.q2) * self.inv_2dt
-               - self.Kt * 0.5 * (i_prev + st.i1))
-        if st.n < 2:  # the second difference needs two past samples
-            raw = 0.0
-            st.n += 1
-        a = self.a
-        y1 = a * st.y1 + (1.0 - a) * raw
-        y2 = a * st.y2 + (1.0 - a) * y1
-        if -1e-280 < y1 < 1e-280:
-            y1 = 0.0
-        if -1e-280 < y2 < 1e-280:
-            y2 = 0.0
-        st.q2, st.q1 = st.q1, q
-        st.i2, st.i1 = st.i1, i_prev
-        st.y1, st.y2 = y1, y2
-        return -y2
+        return force_observer_step(self.P, st.s, float(q), float(i_prev))
 
 
 # ----------------------------------------------------------------------------------------------------------
@@ -96,18 +117,64 @@ class ForceObserver:
 # ----------------------------------------------------------------------------------------------------------
 
 
-class SpeedObserverState:
-    __slots__ = ("x", "v", "d", "y_prev", "v_enc", "hold", "started", "resets")
+#: P layout of a :class:`SpeedObserver` and S layout of a :class:`SpeedObserverState`
+(SO_KT, SO_A01, SO_A11, SO_B0, SO_B1, SO_L0, SO_L1, SO_L2, SO_FC, SO_VEPS, SO_HALF_DEAD, SO_CENTRE, SO_RESET,
+ SO_HOLD_TICKS, SO_A_ENC, SO_INV_DT) = range(16)
+SO_P_SIZE = 16
+SO_X, SO_V, SO_D, SO_Y_PREV, SO_V_ENC, SO_HOLD, SO_STARTED, SO_RESETS = range(8)
+SO_S_SIZE = 8
 
-    def __init__(self):
-        self.x = 0.0
-        self.v = 0.0
-        self.d = 0.0
-        self.y_prev = 0.0
-        self.v_enc = 0.0
-        self.hold = 0
-        self.started = False
-        self.resets = 0
+
+class SpeedObserverState:
+    """Views of the float64 array ``s`` (``SO_*``)."""
+
+    __slots__ = ("s",)
+
+    def __init__(self, s: np.ndarray | None = None):
+        self.s = np.zeros(SO_S_SIZE) if s is None else s
+        self.s[:] = 0.0
+
+    x, v, d, y_prev, v_enc = (_field(i) for i in range(5))
+    hold = _field(SO_HOLD, int)
+    started = _field(SO_STARTED, bool)
+    resets = _field(SO_RESETS, int)
+
+
+@kernel
+def speed_observer_step(p, s, x_meas, i_prev, f_env):
+    """The Luenberger observer of :class:`SpeedObserver`; returns ``(v, trusted)``."""
+    y = x_meas + p[SO_CENTRE]
+    if s[SO_STARTED] == 0.0:
+        s[SO_X], s[SO_V], s[SO_D], s[SO_Y_PREV], s[SO_V_ENC] = y, 0.0, -f_env, y, 0.0
+        s[SO_HOLD], s[SO_STARTED] = p[SO_HOLD_TICKS], 1.0
+        return 0.0, False
+    a = p[SO_A_ENC]
+    s[SO_V_ENC] = a * s[SO_V_ENC] + (1.0 - a) * (y - s[SO_Y_PREV]) * p[SO_INV_DT]
+    s[SO_Y_PREV] = y
+    v = s[SO_V]
+    tau = p[SO_KT] * i_prev + s[SO_D]
+    fc = p[SO_FC]
+    if fc > 0.0:
+        sv = v / p[SO_VEPS]
+        tau -= fc * (1.0 if sv > 1.0 else (-1.0 if sv < -1.0 else sv))
+    xp = s[SO_X] + p[SO_A01] * v + p[SO_B0] * tau
+    vp = p[SO_A11] * v + p[SO_B1] * tau
+    nu = y - xp
+    rd = p[SO_RESET]
+    if nu > rd or nu < -rd:   # the model missed a torque: restart from the encoder
+        s[SO_X], s[SO_V], s[SO_D] = y, s[SO_V_ENC], -f_env
+        s[SO_HOLD] = p[SO_HOLD_TICKS]
+        s[SO_RESETS] += 1.0
+        return 0.0, False
+    h = p[SO_HALF_DEAD]
+    nu = nu - h if nu > h else (nu + h if nu < -h else 0.0)
+    s[SO_X] = xp + p[SO_L0] * nu
+    s[SO_V] = vp + p[SO_L1] * nu
+    s[SO_D] = s[SO_D] + p[SO_L2] * nu
+    if s[SO_HOLD] > 0.0:
+        s[SO_HOLD] -= 1.0
+        return 0.0, False
+    return s[SO_V], True
 
 
 class SpeedObserver:
@@ -132,7 +199,7 @@ class SpeedObserver:
     """
 
     __slots__ = ("kt", "a01", "a11", "b0", "b1", "l0", "l1", "l2", "fc", "v_eps", "half_dead", "centre",
-                 "reset_dist", "hold_ticks", "a_enc", "inv_dt")
+                 "reset_dist", "hold_ticks", "a_enc", "inv_dt", "P")
 
     def __init__(self, mp, encoder, bandwidth_rad_s: float, dt_s: float, reset_counts: float = 0.75,
                  hold_s: float = 0.01, enc_cutoff_rad_s: float = 400.0):
@@ -155,35 +222,10 @@ class SpeedObserver:
         self.hold_ticks = max(1, int(round(hold_s / dt_s)))
         self.a_enc = lowpass_coeff(enc_cutoff_rad_s, dt_s)
         self.inv_dt = 1.0 / dt_s
+        self.P = np.array([self.kt, self.a01, self.a11, self.b0, self.b1, self.l0, self.l1, self.l2, self.fc,
+                           self.v_eps, self.half_dead, self.centre, self.reset_dist, self.hold_ticks, self.a_enc,
+                           self.inv_dt], dtype=float)
 
     def step(self, st: SpeedObserverState, x_meas: float, i_prev: float, f_env: float = 0.0) -> float | None:
-        y = x_meas + self.centre
-        if not st.started:
-            st.x, st.v, st.d, st.y_prev, st.v_enc = y, 0.0, -f_env, y, 0.0
-            st.hold, st.started = self.hold_ticks, True
-            return None
-        a = self.a_enc
-        st.v_enc = a * st.v_enc + (1.0 - a) * (y - st.y_prev) * self.inv_dt
-        st.y_prev = y
-        v = st.v
-        tau = self.kt * i_prev + st.d
-        if self.fc > 0.0:
-            s = v / self.v_eps
-            tau -= self.fc * (1.0 if s > 1.0 else (-1.0 if s < -1.0 else s))
-        xp = st.x + self.a01 * v + self.b0 * tau
-        vp = self.a11 * v + self.b1 * tau
-        nu = y - xp
-        if nu > self.reset_dist or nu < -self.reset_dist:   # the model missed a torque: restart from the encoder
-            st.x, st.v, st.d = y, st.v_enc, -f_env
-            st.hold = self.hold_ticks
-            st.resets += 1
-            return None
-        h = self.half_dead
-        nu = nu - h if nu > h else (nu + h if nu < -h else 0.0)
-        st.x = xp + self.l0 * nu
-        st.v = vp + self.l1 * nu
-        st.d = st.d + self.l2 * nu
-        if st.hold > 0:
-            st.hold -= 1
-            return None
-        return st.v
+        v, ok = speed_observer_step(self.P, st.s, float(x_meas), float(i_prev), float(f_env))
+        return float(v) if ok else None
