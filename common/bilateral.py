@@ -26,12 +26,20 @@ import math
 
 import numpy as np
 
+from common.jit import kernel
 from common.params import ConfigError, Params, param
 from common.smc import MODE_NAMES as SMC_MODE_NAMES
-from common.smc import SMFC, SMHC, SMPC, SMFCParams, SMFCState, SMHCParams, SMPCParams, SMPCState, lowpass_coeff
+from common.smc import (SMFC, SMHC, SMPC, SMFCParams, SMFCState, SMHCParams, SMPCParams, SMPCState, lowpass_coeff,
+                        smfc_step, smhc_step, smpc_step)
 
 __all__ = ["SlavePositionLaw", "MasterForceLaw", "SlaveHybridLaw", "TaskParams", "TaskLaw", "TaskState", "PeerSample",
            "SMC_MODE_NAMES"]
+
+
+@kernel
+def slave_position_step(p, s, x_s, x_m_peer, has_u_prev, u_prev, r_dot, has_v, v, n):
+    """(a) slave: the SMPC (3.19) on ``e = alpha x_m(delayed) - x_s``; ``p`` = [alpha, SMPC P]."""
+    return smpc_step(p[1:], s, p[0] * x_m_peer - x_s, has_u_prev, u_prev, r_dot, has_v, v, True, n)
 
 
 class SlavePositionLaw:
@@ -46,13 +54,22 @@ class SlavePositionLaw:
                  alpha: float = 1.0, velocity_limit: float = math.inf):
         self.pc = SMPC(p, mass, input_gain, dt_s, u_min, u_max, velocity_limit)
         self.alpha = alpha
+        self.P = np.concatenate([[alpha], self.pc.P])
 
-    def new_state(self) -> SMPCState:
-        return SMPCState()
+    def new_state(self, s: np.ndarray | None = None) -> SMPCState:
+        return SMPCState(s=s)
 
     def step(self, st: SMPCState, x_s: float, x_m_peer: float, u_applied_prev: float | None = None,
              r_dot: float = 0.0, v: float | None = None, n: int = 1) -> float:
-        return self.pc.step(st, self.alpha * x_m_peer - x_s, u_applied_prev, r_dot, v, True, n)
+        return float(slave_position_step(self.P, st.s, float(x_s), float(x_m_peer), u_applied_prev is not None,
+                                         0.0 if u_applied_prev is None else float(u_applied_prev), float(r_dot),
+                                         v is not None, 0.0 if v is None else float(v), int(n)))
+
+
+@kernel
+def master_force_step(p, s, f_m, f_s_peer, has_u_prev, u_prev, n):
+    """(a), (b) master: the SMFC (3.32) on ``sigma = -beta F_s(delayed) - F_m``; ``p`` = [beta, SMFC P]."""
+    return smfc_step(p[1:], s, -p[0] * f_s_peer, f_m, has_u_prev, u_prev, n)
 
 
 class MasterForceLaw:
@@ -62,13 +79,23 @@ class MasterForceLaw:
                  beta: float = 1.0):
         self.fc = SMFC(p, mass, input_gain, dt_s, u_min, u_max)
         self.beta = beta
+        self.P = np.concatenate([[beta], self.fc.P])
 
-    def new_state(self) -> SMFCState:
-        return SMFCState()
+    def new_state(self, s: np.ndarray | None = None) -> SMFCState:
+        return SMFCState(s=s)
 
     def step(self, st: SMFCState, f_m: float, f_s_peer: float, u_applied_prev: float | None = None,
              n: int = 1) -> float:
-        return self.fc.step(st, -self.beta * f_s_peer, f_m, u_applied_prev, n)
+        return float(master_force_step(self.P, st.s, float(f_m), float(f_s_peer), u_applied_prev is not None,
+                                       0.0 if u_applied_prev is None else float(u_applied_prev), int(n)))
+
+
+@kernel
+def slave_hybrid_step(p, s, x_s, f_s, x_m_peer, has_u_prev, u_prev, r_dot, has_v, v, n):
+    """(b) slave: the SMHC reflex (4.12, 4.3) with ``e_p = alpha x_m(delayed) - x_s`` and limits +-F_lim;
+    ``p`` = [alpha, F_lim, SMHC P]."""
+    f_lim = p[1]
+    return smhc_step(p[2:], s, p[0] * x_m_peer - x_s, f_s, f_lim, -f_lim, has_u_prev, u_prev, r_dot, has_v, v, n)
 
 
 class SlaveHybridLaw:
@@ -84,14 +111,17 @@ class SlaveHybridLaw:
         self.hc = SMHC(p, mass, input_gain, dt_s, u_min, u_max, velocity_limit)
         self.alpha = alpha
         self.f_lim = force_limit
+        self.P = np.concatenate([[alpha, force_limit], self.hc.P])
 
-    def new_state(self):
-        return self.hc.new_state()
+    def new_state(self, s: np.ndarray | None = None):
+        return self.hc.new_state(s=s)
 
     def step(self, st, x_s: float, f_s: float, x_m_peer: float, u_applied_prev: float | None = None,
              r_dot: float = 0.0, v: float | None = None, n: int = 1) -> float:
-        return self.hc.step(st, self.alpha * x_m_peer - x_s, f_s, self.f_lim, -self.f_lim, u_applied_prev,
-                            r_dot, v, n)
+        return float(slave_hybrid_step(self.P, st.s, float(x_s), float(f_s), float(x_m_peer),
+                                       u_applied_prev is not None,
+                                       0.0 if u_applied_prev is None else float(u_applied_prev), float(r_dot),
+                                       v is not None, 0.0 if v is None else float(v), int(n)))
 
 
 @dataclasses.dataclass(frozen=True)
@@ -118,17 +148,120 @@ class TaskParams(Params):
                                      "smoothed age beyond one tick; 0 = always the fresh values", min=0.0)
 
 
-class TaskState:
-    __slots__ = ("u", "sig", "dsig", "ex", "dex", "started", "age")
+#: TaskLaw P layout: constants, then per peer alpha, beta and this peer's row of lambda B_t^{-1}
+(TL_N, TL_ME, TL_DT, TL_A, TL_C, TL_DX, TL_DF, TL_C_SLOW, TL_DX_SLOW, TL_AGE_SCALE, TL_AGE_A, TL_LO,
+ TL_HI) = range(13)
+TL_HDR = 13
+#: TaskState S layout (n peers): started, smoothed age, then u[n], sig[n], dsig[n], ex[n-1], dex[n-1], and
+#: scratch: the new sig[n] and the step's inputs x[n], f[n] (so a compiled caller needs no allocation)
+TS_STARTED, TS_AGE = range(2)
+TS_U = 2
 
-    def __init__(self, n: int):
-        self.u = [0.0] * n
-        self.sig = [0.0] * n
-        self.dsig = [0.0] * n
-        self.ex = [0.0] * (n - 1)
-        self.dex = [0.0] * (n - 1)
-        self.started = False
-        self.age = 0.0
+
+def task_state_size(n: int) -> int:
+    return TS_U + 3 * n + 2 * (n - 1) + 3 * n
+
+
+class TaskState:
+    """``u, sig, dsig, ex, dex`` (arrays), ``started``, ``age``: views of the float64 array ``s``."""
+
+    __slots__ = ("s", "n", "u", "sig", "dsig", "ex", "dex", "sig_new", "x_in", "f_in")
+
+    def __init__(self, n: int, s: np.ndarray | None = None):
+        self.s = np.zeros(task_state_size(n)) if s is None else s
+        self.s[:] = 0.0
+        self.n = n
+        o = TS_U
+        self.u, self.sig, self.dsig = self.s[o:o + n], self.s[o + n:o + 2 * n], self.s[o + 2 * n:o + 3 * n]
+        o += 3 * n
+        self.ex, self.dex = self.s[o:o + n - 1], self.s[o + n - 1:o + 2 * n - 2]
+        o += 2 * n - 2
+        self.sig_new, self.x_in, self.f_in = self.s[o:o + n], self.s[o + n:o + 2 * n], self.s[o + 2 * n:o + 3 * n]
+
+    @property
+    def started(self) -> bool:
+        return bool(self.s[TS_STARTED])
+
+    @started.setter
+    def started(self, b: bool) -> None:
+        self.s[TS_STARTED] = float(b)
+
+    @property
+    def age(self) -> float:
+        return float(self.s[TS_AGE])
+
+    @age.setter
+    def age(self, a: float) -> None:
+        self.s[TS_AGE] = a
+
+
+@kernel
+def task_step(p, s, x, f, has_u_prev, u_prev, age_ticks, v_limit, r_dot, has_v, v, elapsed):
+    """(5.43) ``u_k = u_{k-1} - lambda B_t^{-1} (sigma_t_dot + D_t sigma_t)`` for this peer (:meth:`TaskLaw.step`):
+    position tasks ``sigma = C e + e_dot``, ``e = x_i - alpha_i x_0`` (5.15)-(5.18), the force task
+    ``F_0 + sum beta_i F_i`` (5.16), (5.25); returns this peer's input."""
+    n = int(p[TL_N])
+    me = int(p[TL_ME])
+    al = p[TL_HDR:TL_HDR + n]
+    be = p[TL_HDR + n:TL_HDR + 2 * n]
+    row = p[TL_HDR + 2 * n:TL_HDR + 3 * n]
+    o = TS_U
+    su, ssig, sdsig = s[o:o + n], s[o + n:o + 2 * n], s[o + 2 * n:o + 3 * n]
+    o += 3 * n
+    sex, sdex = s[o:o + n - 1], s[o + n - 1:o + 2 * n - 2]
+    o += 2 * n - 2
+    sig = s[o:o + n]
+    a, dt = p[TL_A], p[TL_DT]
+    if elapsed != 1:
+        a, dt = a ** float(elapsed), dt * elapsed
+    c, dx = p[TL_C], p[TL_DX]
+    scale = p[TL_AGE_SCALE]
+    if scale > 0.0:
+        age_a = p[TL_AGE_A]
+        s[TS_AGE] = age_a * s[TS_AGE] + (1.0 - age_a) * max(age_ticks - 1.0, 0.0)
+        w = 1.0 / (1.0 + s[TS_AGE] / scale)
+        c = p[TL_C_SLOW] + w * (c - p[TL_C_SLOW])
+        dx = p[TL_DX_SLOW] + w * (dx - p[TL_DX_SLOW])
+    started = s[TS_STARTED] != 0.0
+    x0 = x[0]
+    sig[:] = 0.0
+    for i in range(1, n):
+        e = x[i] - al[i] * x0                                                    # (5.15)
+        if not started:
+            sex[i - 1] = e
+        de = a * sdex[i - 1] + (1.0 - a) * (e - sex[i - 1]) / dt
+        sex[i - 1], sdex[i - 1] = e, de
+        sig[i - 1] = c * e + de                                                  # (5.18)
+        if i == me and v_limit != math.inf:
+            v_dev = v if has_v else de + r_dot
+            if sig[i - 1] > v_dev + v_limit:
+                sig[i - 1] = v_dev + v_limit
+            elif sig[i - 1] < v_dev - v_limit:
+                sig[i - 1] = v_dev - v_limit
+    fs = f[0]
+    for j in range(1, n):
+        fs += be[j] * f[j]
+    sig[n - 1] = fs                                                              # (5.16), (5.25)
+    if not started:
+        ssig[:] = sig
+        s[TS_STARTED] = 1.0
+    incr = 0.0
+    for k in range(n):
+        if k == n - 1:
+            ds = a * sdsig[k] + (1.0 - a) * (sig[k] - ssig[k]) / dt
+        else:
+            ds = (sig[k] - ssig[k]) / dt
+        sdsig[k] = ds
+        incr += row[k] * (elapsed * ds + elapsed * (dx if k < n - 1 else p[TL_DF]) * sig[k])   # (5.43)
+    ssig[:] = sig
+    up = u_prev if has_u_prev else su[me]
+    u = up - incr
+    if u > p[TL_HI]:
+        u = p[TL_HI]
+    elif u < p[TL_LO]:
+        u = p[TL_LO]
+    su[me] = u
+    return u
 
 
 class TaskLaw:
@@ -173,9 +306,12 @@ class TaskLaw:
         self.u_limits = [tuple(map(float, lim)) for lim in u_limits]
         self.age_scale_ticks = p.age_scale_ms * 1e-3 / dt_s
         self.age_a = math.exp(-dt_s / 0.05)   # 50 ms smoothing of the data age
+        lo, hi = self.u_limits[me]
+        self.P = np.concatenate([[n, me, dt_s, self.a, self.c, self.d_x, self.d_f, self.c_slow, self.d_x_slow,
+                                  self.age_scale_ticks, self.age_a, lo, hi], self.alphas, self.betas, self.row])
 
-    def new_state(self) -> TaskState:
-        return TaskState(self.n)
+    def new_state(self, s: np.ndarray | None = None) -> TaskState:
+        return TaskState(self.n, s)
 
     def step(self, st: TaskState, x, f, u_applied_prev: float | None = None, age_ticks: float = 0.0,
              v_limit: float = math.inf, r_dot: float = 0.0, v: float | None = None, n: int = 1) -> float:
@@ -192,55 +328,11 @@ class TaskLaw:
         bit for bit. ``n``: ticks since this peer's last step (1 normally, more after missed ticks): the task
         errors' derivatives and the reaching terms use the real elapsed time (as :meth:`common.smc.SMPC.step`);
         1 is (5.43) bit for bit."""
-        elapsed = n
-        n, a, dt = self.n, self.a, self.dt
-        if elapsed != 1:
-            a, dt = a ** elapsed, dt * elapsed
-        c, dx = self.c, self.d_x
-        if self.age_scale_ticks > 0.0:
-            st.age = self.age_a * st.age + (1.0 - self.age_a) * max(age_ticks - 1.0, 0.0)
-            w = 1.0 / (1.0 + st.age / self.age_scale_ticks)
-            c = self.c_slow + w * (c - self.c_slow)
-            dx = self.d_x_slow + w * (dx - self.d_x_slow)
-        x0 = x[0]
-        sig = [0.0] * n
-        for i in range(1, n):
-            e = x[i] - self.alphas[i] * x0
-            if not st.started:
-                st.ex[i - 1] = e
-            de = a * st.dex[i - 1] + (1.0 - a) * (e - st.ex[i - 1]) / dt
-            st.ex[i - 1], st.dex[i - 1] = e, de
-            sig[i - 1] = c * e + de
-            if i == self.me and v_limit != math.inf:
-                v_dev = de + r_dot if v is None else v
-                if sig[i - 1] > v_dev + v_limit:
-                    sig[i - 1] = v_dev + v_limit
-                elif sig[i - 1] < v_dev - v_limit:
-                    sig[i - 1] = v_dev - v_limit
-        fs = f[0]
-        for j in range(1, n):
-            fs += self.betas[j] * f[j]
-        sig[n - 1] = fs
-        if not st.started:
-            st.sig = list(sig)
-            st.started = True
-        incr = 0.0
-        for k in range(n):
-            ds = a * st.dsig[k] + (1.0 - a) * (sig[k] - st.sig[k]) / dt if k == n - 1 else \
-                (sig[k] - st.sig[k]) / dt
-            st.dsig[k] = ds
-            incr += self.row[k] * (elapsed * ds + elapsed * (dx if k < n - 1 else self.d_f) * sig[k])
-        st.sig = sig
-        me = self.me
-        u_prev = st.u[me] if u_applied_prev is None else u_applied_prev
-        u = u_prev - incr
-        lo, hi = self.u_limits[me]
-        if u > hi:
-            u = hi
-        elif u < lo:
-            u = lo
-        st.u[me] = u
-        return u
+        st.x_in[:] = x
+        st.f_in[:] = f
+        return float(task_step(self.P, st.s, st.x_in, st.f_in, u_applied_prev is not None,
+                               0.0 if u_applied_prev is None else float(u_applied_prev), float(age_ticks),
+                               float(v_limit), float(r_dot), v is not None, 0.0 if v is None else float(v), int(n)))
 
 
 class PeerSample:
