@@ -354,3 +354,42 @@ class PeerSample:
         self.velocity = velocity
         self.force = force
         self.mode = mode
+
+
+class SideArrays:
+    """Builds a side's two arrays for its compiled step: ``P`` (parameters) and ``S`` (state), each a header of
+    named slots followed by its components' blocks, whose offsets are stored in ``P`` (so a compiled caller
+    finds every block from ``P`` alone). ``S`` is allocated first (:meth:`state`) so the components' state
+    objects can be built as views of it; ``P`` is assembled at the end (:meth:`param` then :meth:`build_p`)."""
+
+    def __init__(self, p_header: int, s_sizes: dict[str, int], s_header: int):
+        self._p_blocks: list[np.ndarray] = [np.zeros(p_header)]
+        self._p_len = p_header
+        self._s_off: dict[str, int] = {}
+        o = s_header
+        for name, size in s_sizes.items():
+            self._s_off[name] = o
+            o += size
+        self.S = np.zeros(o)
+        self._s_size = dict(s_sizes)
+
+    def state(self, name: str) -> np.ndarray:
+        o = self._s_off[name]
+        return self.S[o:o + self._s_size[name]]
+
+    def s_offset(self, name: str) -> int:
+        return self._s_off[name]
+
+    def param(self, block) -> int:
+        """Append a parameter block; returns its offset in P."""
+        block = np.asarray(block, dtype=float).ravel()
+        o = self._p_len
+        self._p_blocks.append(block)
+        self._p_len += block.size
+        return o
+
+    def build_p(self, header: dict[int, float]) -> np.ndarray:
+        P = np.concatenate(self._p_blocks)
+        for i, v in header.items():
+            P[i] = v
+        return P

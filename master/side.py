@@ -3,21 +3,118 @@
 ``MasterSide.step(tick, peer)`` is one read -> update -> write cycle without I/O: it takes the newest slave
 sample received (or None before the first), measures, runs the law, advances the plant over one tick with
 the input it applied and returns the sample to send. The same object runs in lockstep (experiments/lockstep)
-and, later, inside a real-time process.
+and inside a real-time process.
 
 Forces are on each side's environment: the master's environment is the operator's hand, so the force the
 operator feels from the device is ``-F_m`` and the bilateral goal is ``F_m = -beta F_s`` (5.8).
+
+Compiled (issue 10): the whole step is :func:`master_step_kernel` (and a missed tick :func:`master_hold_kernel`),
+a ``common.jit.kernel`` of the side's parameter array ``side.P`` and state array ``side.S`` (layouts ``MP_*`` /
+``MS_*`` below; each component's block offset is in ``P``), callable from other compiled code: a compiled
+driver can step the side without Python. The hand's intent (a time function) is packed into ``P``
+(:func:`common.environment.pack_trajectory`) and evaluated by the kernel. The component objects (``plant``,
+``observer``, ``law``, ``drive``, ...) and their states (``state``, ``obs_state``, ``law_state``) stay
+readable: the states are views of ``S``.
 """
 
 from __future__ import annotations
 
-from common.bilateral import MasterForceLaw, PeerSample, TaskLaw
-from common.drive import Drive
-from common.environment import evaluate
-from common.observers import ForceObserver, ObserverState
+import math
+
+import numpy as np
+
+from common.bilateral import MasterForceLaw, PeerSample, SideArrays, TaskLaw, master_force_step, task_step
+from common.drive import DR_P_SIZE, DR_S_SIZE, DR_U_CMD, Drive, drive_brake, drive_resume, drive_stale
+from common.environment import evaluate, pack_trajectory, trajectory_eval
+from common.jit import kernel
+from common.observers import FO_P_SIZE, FO_S_SIZE, ForceObserver, ObserverState, force_observer_step
+from common.plants import P_SIZE, S_SIZE, S_V, S_X, PlantState, dc_motor, plant_step
+from common.sensors import Encoder, encoder_count_read
 from common.sides import MasterParams  # noqa: F401  (re-exported: the side builds from it)
-from common.plants import PlantState, dc_motor
-from common.sensors import Encoder
+
+ARCH_CODES = {"a": 0, "b": 1, "c": 2}
+
+#: P header: architecture code, dt, encoder resolution and phase, then the offsets of the component blocks
+#: (plant, observer, law, drive, hand intent trajectory)
+(MP_ARCH, MP_DT, MP_ENC_RES, MP_ENC_PHASE, MP_O_PLANT, MP_O_OBS, MP_O_LAW, MP_O_DRIVE, MP_O_HAND, MP_O_HAND_N,
+ MP_OS_PLANT, MP_OS_OBS, MP_OS_LAW, MP_OS_LAW_N, MP_OS_DRIVE) = range(15)
+MP_HDR = 16
+#: S header: the current applied last tick, the last f_hat and x_meas, the sequence number, and the restart
+#: request of :meth:`MasterSide.restart_law` (flag, input); then the component states
+MS_U, MS_F_HAT, MS_X_MEAS, MS_SEQ, MS_RESTART, MS_RESTART_U = range(6)
+MS_HDR = 8
+
+
+@kernel
+def master_step_kernel(P, S, tick, peer_position, peer_force, peer_age_ticks, has_peer):
+    """One master tick (read -> update -> write, no I/O); returns ``(x_meas, f_hat, mode)`` (mode 0).
+
+    ``peer_*``: the newest slave sample (``has_peer`` False before the first); ``peer_age_ticks``: this tick
+    minus its send tick."""
+    op, ps = int(P[MP_O_PLANT]), int(P[MP_OS_PLANT])
+    plant_p, plant_s = P[op:op + P_SIZE], S[ps:ps + S_SIZE]
+    o, so = int(P[MP_O_OBS]), int(P[MP_OS_OBS])
+    obs_p, obs_s = P[o:o + FO_P_SIZE], S[so:so + FO_S_SIZE]
+    o = int(P[MP_OS_DRIVE])
+    drive_s = S[o:o + DR_S_SIZE]
+    o, nl = int(P[MP_O_LAW]), int(P[MP_OS_LAW])
+    law_p, law_s = P[o:], S[nl:nl + int(P[MP_OS_LAW_N])]
+    o = int(P[MP_O_HAND])
+    hand = P[o:o + int(P[MP_O_HAND_N])]
+    t = tick * P[MP_DT]
+    # read: the encoder, and the observer (3.34)-(3.35) with the current applied over the last tick
+    x_meas = encoder_count_read(P[MP_ENC_RES], P[MP_ENC_PHASE], plant_s[S_X])
+    f_hat = force_observer_step(obs_p, obs_s, x_meas, S[MS_U])
+    # update: ticks since the law's last step, and the input it resumes from (its own unless restarted)
+    n = drive_resume(drive_s, tick)
+    has_u_prev = S[MS_RESTART] != 0.0
+    u_prev = S[MS_RESTART_U]
+    S[MS_RESTART] = 0.0
+    if int(P[MP_ARCH]) == 2:
+        xs, fs = (peer_position, peer_force) if has_peer else (0.0, 0.0)
+        age = peer_age_ticks if has_peer else 0
+        n_peers = int(law_p[0])
+        xin = law_s[law_s.size - 2 * n_peers:law_s.size - n_peers]
+        fin = law_s[law_s.size - n_peers:]
+        xin[0], xin[1] = x_meas, xs
+        fin[0], fin[1] = f_hat, fs
+        u = task_step(law_p, law_s, xin, fin, has_u_prev, u_prev, float(age), math.inf, 0.0, False, 0.0, n)
+    else:
+        fs = peer_force if has_peer else 0.0
+        u = master_force_step(law_p, law_s, f_hat, fs, has_u_prev, u_prev, n)      # SMFC (3.32)
+    # write: the current to the plant, which moves against the operator's hand
+    xh, vh = trajectory_eval(hand, t)
+    drive_s[DR_U_CMD] = u
+    S[MS_U] = plant_step(plant_p, plant_s, u, 0.0, xh, vh, 0.0, 0.0, 0.0, 0.0)
+    S[MS_F_HAT], S[MS_X_MEAS] = f_hat, x_meas
+    S[MS_SEQ] += 1.0
+    return x_meas, f_hat, 0
+
+
+@kernel
+def master_hold_kernel(P, S, tick, brake):
+    """A missed tick (:meth:`MasterSide.hold_step`): sensors keep sampling, the drive holds, brakes or coasts."""
+    op, ps = int(P[MP_O_PLANT]), int(P[MP_OS_PLANT])
+    plant_p, plant_s = P[op:op + P_SIZE], S[ps:ps + S_SIZE]
+    o, so = int(P[MP_O_OBS]), int(P[MP_OS_OBS])
+    o2 = int(P[MP_O_DRIVE])
+    ds = int(P[MP_OS_DRIVE])
+    drive_p, drive_s = P[o2:o2 + DR_P_SIZE], S[ds:ds + DR_S_SIZE]
+    oh = int(P[MP_O_HAND])
+    hand = P[oh:oh + int(P[MP_O_HAND_N])]
+    x_meas = encoder_count_read(P[MP_ENC_RES], P[MP_ENC_PHASE], plant_s[S_X])
+    S[MS_X_MEAS] = x_meas
+    S[MS_F_HAT] = force_observer_step(P[o:o + FO_P_SIZE], S[so:so + FO_S_SIZE], x_meas, S[MS_U])
+    if brake:
+        u = drive_brake(drive_p, drive_s, plant_s[S_V])
+    else:
+        u = drive_stale(drive_p, drive_s, plant_s[S_V])
+    xh, vh = trajectory_eval(hand, tick * P[MP_DT])
+    S[MS_U] = plant_step(plant_p, plant_s, u, 0.0, xh, vh, 0.0, 0.0, 0.0, 0.0)
+
+
+def _view(i, conv=float):
+    return property(lambda self: conv(self.S[i]), lambda self, val: self.S.__setitem__(i, val))
 
 
 class MasterSide:
@@ -28,11 +125,9 @@ class MasterSide:
         self.dt = dt_s
         mp = p.plant
         self.plant = dc_motor(mp, dt_s, p.hand.stiffness, p.hand.damping)
-        self.state = PlantState()
         self.encoder = Encoder(p.encoder)
         self.observer = ForceObserver(p.observer, mp.inertia_kgm2, mp.viscous_nms_per_rad,
                                       mp.torque_constant_nm_per_a, dt_s)
-        self.obs_state = ObserverState()
         if arch in ("a", "b"):
             self.law = MasterForceLaw(p.force_law, mp.inertia_kgm2, mp.torque_constant_nm_per_a, dt_s,
                                       -mp.current_limit_a, mp.current_limit_a, beta)
@@ -42,14 +137,28 @@ class MasterSide:
             self.law = task
         else:
             raise ValueError(f"unknown architecture {arch!r}")
-        self.law_state = self.law.new_state()
-        self.u = 0.0          # the current the motor got last tick
+        law_size = self.law.new_state().s.size
+        arr = SideArrays(MP_HDR, {"plant": S_SIZE, "obs": FO_S_SIZE, "law": law_size, "drive": DR_S_SIZE}, MS_HDR)
+        self.S = arr.S
+        self.state = PlantState(s=arr.state("plant"))
+        self.obs_state = ObserverState(s=arr.state("obs"))
+        self._law_s = arr.state("law")
+        self.law_state = self.law.new_state(s=self._law_s)
         # the drive (common/drive.py): its command watchdog, and the law's elapsed ticks between steps
-        self.drive = Drive(p.drive, dt_s, mp.torque_constant_nm_per_a, mp.current_limit_a)
-        self._restart_from: float | None = None   # set by restart_law: the next step starts afresh from it
-        self.f_hat = 0.0
-        self.x_meas = 0.0
-        self.seq = 0
+        self.drive = Drive(p.drive, dt_s, mp.torque_constant_nm_per_a, mp.current_limit_a, S=arr.state("drive"))
+        hand = pack_trajectory(p.hand.intent)
+        self.P = arr.build_p({
+            MP_ARCH: ARCH_CODES[arch], MP_DT: dt_s, MP_ENC_RES: self.encoder.res, MP_ENC_PHASE: self.encoder.phase,
+            MP_O_PLANT: arr.param(self.plant.P), MP_O_OBS: arr.param(self.observer.P),
+            MP_O_DRIVE: arr.param(self.drive.P), MP_O_HAND: arr.param(hand), MP_O_HAND_N: hand.size,
+            MP_O_LAW: arr.param(self.law.P),      # last: the law's block runs to the end of P
+            MP_OS_PLANT: arr.s_offset("plant"), MP_OS_OBS: arr.s_offset("obs"), MP_OS_LAW: arr.s_offset("law"),
+            MP_OS_LAW_N: law_size, MP_OS_DRIVE: arr.s_offset("drive")})
+
+    u = _view(MS_U)            # the current the motor got last tick
+    f_hat = _view(MS_F_HAT)
+    x_meas = _view(MS_X_MEAS)
+    seq = _view(MS_SEQ, int)
 
     def hand_force_on_device(self, t: float) -> float:
         """True force of the hand on the device (N·m): what the operator pushes with."""
@@ -71,7 +180,7 @@ class MasterSide:
         xh, vh = evaluate(self.p.hand.intent, tick * self.dt)
         self.state.x, self.state.v = float(xh), float(vh)
         self.x_meas = self.encoder.read(self.state.x)
-        self.obs_state = ObserverState(self.x_meas)
+        self.obs_state = ObserverState(self.x_meas, s=self.obs_state.s)
         self.f_hat = 0.0
 
     def hold_step(self, tick: int, brake: bool = False) -> None:
@@ -79,39 +188,20 @@ class MasterSide:
         the drive's command watchdog fires, then braking or coasting (common/drive.py); the encoder and
         observer keep sampling so the observer's differences stay one tick wide. ``brake``: a tick on which
         the side runs no law (its node's overload safe state): the drive brakes at once."""
-        self.x_meas = self.encoder.read(self.state.x)
-        self.f_hat = self.observer.step(self.obs_state, self.x_meas, self.u)
-        u = self.drive.brake(self.state.v) if brake else self.drive.stale(self.state.v)
-        xh, vh = evaluate(self.p.hand.intent, tick * self.dt)
-        self.u = self.plant.step(self.state, u, 0.0, xh, vh)
+        master_hold_kernel(self.P, self.S, int(tick), bool(brake))
 
     def restart_law(self) -> None:
         """After the overload safe state: the law's next step starts from a fresh state and the input the
         drive applied (bumpless: no stale accumulated command, no old sliding variable)."""
-        self.law_state = self.law.new_state()
-        self._restart_from = self.u
+        self.law_state = self.law.new_state(s=self._law_s)
+        self.S[MS_RESTART], self.S[MS_RESTART_U] = 1.0, self.S[MS_U]
         self.drive.restarts += 1
         self.drive.last_step_tick = None     # a fresh law: its first step spans one tick, not the safe state
 
     def step(self, tick: int, peer: PeerSample | None) -> PeerSample:
-        t = tick * self.dt
-        x_meas = self.encoder.read(self.state.x)
-        f_hat = self.observer.step(self.obs_state, x_meas, self.u)
-        # ticks since the law's last step (its derivatives use the real elapsed time), and the input it resumes
-        # from: None (its own last command: the thesis law bit for bit) unless restart_law() was called
-        n = self.drive.resume(tick)
-        u_prev = self._restart_from
-        self._restart_from = None
-        if self.arch == "c":
-            xs, fs = (peer.position, peer.force) if peer is not None else (0.0, 0.0)
-            age = tick - peer.sent_tick if peer is not None else 0
-            u = self.law.step(self.law_state, [x_meas, xs], [f_hat, fs], u_prev, age, n=n)
+        if peer is None:
+            x_meas, f_hat, _ = master_step_kernel(self.P, self.S, int(tick), 0.0, 0.0, 0, False)
         else:
-            fs = peer.force if peer is not None else 0.0
-            u = self.law.step(self.law_state, f_hat, fs, u_prev, n)
-        xh, vh = evaluate(self.p.hand.intent, t)
-        self.drive.command(u)
-        self.u = self.plant.step(self.state, u, 0.0, xh, vh)
-        self.f_hat, self.x_meas = f_hat, x_meas
-        self.seq += 1
-        return PeerSample(self.seq, tick, x_meas, 0.0, f_hat)
+            x_meas, f_hat, _ = master_step_kernel(self.P, self.S, int(tick), float(peer.position), float(peer.force),
+                                                  int(tick - peer.sent_tick), True)
+        return PeerSample(int(self.S[MS_SEQ]), tick, float(x_meas), 0.0, float(f_hat))
