@@ -343,3 +343,493 @@ def lk_step(ls, lf, ow, hi, hf, in_i, in_f, n_in, tick, sch, out_i, out_f):
     if ls[LK_N] > 0 and hi[0, H_REL] <= tick:
         return lk_release(ls, hi, hf, tick, out_i, out_f)
     return 0
+
+
+# ------------------------------------------------------------------------------------------------ the node
+#
+# A node's state: ``ni`` int64 (parameters in ticks, the policy's state, and the receiver's, the inline
+# link's, the miss window's and the counters' regions at the offsets in its header), ``nf`` float64 (the
+# policy's floats, the held peer message's floats, the link's probabilities, the one-way age ring), and the
+# queue arrays ``qi`` / ``qf`` (rows: [0, cap) the link's heap, [cap, 2 cap) what it released this tick,
+# [2 cap, 3 cap) the frames decoded this tick, [3 cap, 4 cap) the link's per-message schedule), grown by the
+# node when a tick could overflow them. A payload row (a decoded frame) is P_* ints and Q_* floats.
+
+(P_REASON, P_EPOCH, P_SEQ, P_SENT, P_MODE, P_FLAGS, P_SLEN, P_SND) = range(8)
+P_LEN = P_SND + 8                       # the sender's <= 64 bytes in 8 words
+(Q_TIME, Q_POS, Q_VEL, Q_FORCE, Q_LIMIT, Q_LEN) = range(6)
+P_OK, P_UNDECODED = -1, -2              # P_REASON: valid; not decoded by the compiled fast path
+
+(N_SLAVE, N_WATCHDOG, N_FADE, N_RAMP, N_EXCH, N_WIN, N_MAXGAP, N_TOGAP, N_RECOVER, N_MAXTO, N_BRAKE, N_HASLINK,
+ N_LDELAY, N_EXPECT, N_CAP, N_EPOCH_OWN, N_OSND_LEN,
+ N_TICK, N_SEQ, N_SENT, N_FRAMES, N_HAS_ARR, N_ARR, N_SAFE, N_SAFE_SINCE, N_HAS_RESUME, N_RESUME, N_SAFE_ENTRIES,
+ N_HAS_HOLD, N_ESTOP, N_FORCE_SAFE, N_HAS_PEPOCH, N_PEPOCH, N_REENG, N_REENGS, N_SKIPS, N_HAS_PREV, N_PREV_SENT,
+ N_PREV_ARR, N_NMISS, N_MRUN, N_TO_N, N_TO_HEAD, N_OVERLOAD, N_CALM, N_OV_TICKS, N_SAFE_REASON, N_NAGES,
+ N_EST_HAS, N_EST_FLAG, N_EST_EPOCH, N_EST_N, N_PSND_LEN, N_HAS_LATEST, N_LAT,
+ ) = range(55)
+(N_O_RX, N_O_SEEN, N_O_RET, N_O_LS, N_O_MISS, N_O_TO, N_O_REJ, N_O_SR, N_O_SRF, N_O_EST, N_O_PSND, N_O_OSND,
+ N_O_END) = range(N_LAT + P_LEN, N_LAT + P_LEN + 13)
+N_HEADER = N_O_END + 1
+EST_MAX = 64                            # estop flag transitions kept per tick (the last one always)
+N_REASONS_SAFE = 5                      # shutdown, emergency stop, overload, no peer yet, peer silent
+
+(F_ENTER, F_EXIT, F_RSTEP, F_FLIMIT, F_USED_POS, F_USED_F, F_BF_POS, F_BF_F, F_HOLD, F_GAP0, F_GAP, F_LAT) = range(12)
+F_O_LF = F_LAT + Q_LEN
+F_O_AGES = F_O_LF + LF_LEN
+AGE_RING = 1 << 20
+
+# events a node kernel reports to the Python around it (bits of its first return value)
+EV_OV_ENTER, EV_RESTART_LAW, EV_SAFE_ENTER, EV_NEED_ESTOP, EV_BRAKE, EV_PEER_NONE = 1, 2, 4, 8, 16, 32
+EV_FAULT_EDGE, EV_GROW, EV_UNDECODED = -1, -2, -3   # nothing done: adopt the link's parameters / grow the
+                                                    # queue / decode the frame in Python, then call again
+
+
+@kernel
+def node_timing(ni, nf, k, missed):
+    """The overload supervisor (``Node._timing``): count this tick in the miss window and in the safe
+    state's time by reason; enter or leave the overload safe state. Returns EV_* bits."""
+    ev = 0
+    if ni[N_SAFE] != 0:
+        r = (0 if ni[N_FORCE_SAFE] != 0 else 1 if ni[N_ESTOP] != 0 else 2 if ni[N_OVERLOAD] != 0
+             else 3 if ni[N_HAS_ARR] == 0 else 4)
+        ni[N_SAFE_REASON] = r
+        o = ni[N_O_SR] + r
+        if ni[o] == 0:
+            ni[ni[N_O_SRF] + r] = k                 # first tick with this reason: the summary's dict order
+        ni[o] += 1
+    win = ni[N_WIN]
+    i = k % win
+    m = 1 if missed else 0
+    mo = ni[N_O_MISS]
+    ni[N_NMISS] += m - ni[mo + i]
+    ni[mo + i] = m
+    to = ni[N_O_TO]
+    cap = win + 1
+    if not missed and ni[N_MRUN] > ni[N_TOGAP]:
+        ni[to + (ni[N_TO_HEAD] + ni[N_TO_N]) % cap] = k
+        ni[N_TO_N] += 1
+    ni[N_MRUN] = ni[N_MRUN] + 1 if missed else 0
+    while ni[N_TO_N] > 0 and k - ni[to + ni[N_TO_HEAD]] >= win:
+        ni[N_TO_HEAD] = (ni[N_TO_HEAD] + 1) % cap
+        ni[N_TO_N] -= 1
+    if ni[N_OVERLOAD] == 0:
+        if ni[N_NMISS] > nf[F_ENTER] or ni[N_MRUN] > ni[N_MAXGAP] or ni[N_TO_N] > ni[N_MAXTO]:
+            ni[N_OVERLOAD] = 1
+            ni[N_CALM] = k
+            ev |= EV_OV_ENTER
+    else:
+        ni[N_OV_TICKS] += 1
+        if ni[N_NMISS] > nf[F_EXIT] or ni[N_MRUN] > ni[N_TOGAP] or ni[N_TO_N] > 0:
+            ni[N_CALM] = k
+        elif k - ni[N_CALM] >= ni[N_RECOVER]:
+            ni[N_OVERLOAD] = 0
+            if ni[N_BRAKE] != 0:
+                ev |= EV_RESTART_LAW
+    return ev
+
+
+@kernel
+def _same_sender(ni, row):
+    n = ni[N_PSND_LEN]
+    if n == 0 or row[P_SLEN] != n:
+        return False
+    o = ni[N_O_PSND]
+    for w in range(8):
+        if row[P_SND + w] != ni[o + w]:
+            return False
+    return True
+
+
+@kernel
+def _offer_rows(ni, nf, ri, rf, n, k, now):
+    """Offer ``n`` released payload rows to the receiver in order (rejected frames counted by reason) and keep
+    the policy's bookkeeping of accepted ones (``Node._read``)."""
+    rs = ni[ni[N_O_RX]:ni[N_O_RX] + RX_LEN]
+    seen = ni[ni[N_O_SEEN]:ni[N_O_RET]]
+    ret = ni[ni[N_O_RET]:ni[N_O_LS]]
+    for j in range(n):
+        row = ri[j]
+        reason = row[P_REASON]
+        if reason >= 0:
+            ni[ni[N_O_REJ] + reason] += 1
+            continue
+        epoch = row[P_EPOCH]
+        first = rs[RX_HAS] == 0
+        if rx_offer(rs, seen, ret, epoch, row[P_SEQ], row[P_SENT], _same_sender(ni, row)) == 0:
+            continue
+        if first:
+            ni[N_PSND_LEN] = row[P_SLEN]
+            for w in range(8):
+                ni[ni[N_O_PSND] + w] = row[P_SND + w]
+        for c in range(P_LEN):
+            ni[N_LAT + c] = row[c]
+        for c in range(Q_LEN):
+            nf[F_LAT + c] = rf[j, c]
+        ni[N_HAS_LATEST] = 1
+        ni[N_HAS_ARR] = 1
+        ni[N_ARR] = k
+        age = now - rf[j, Q_TIME]
+        if age >= 0.0:
+            nf[F_O_AGES + ni[N_NAGES] % AGE_RING] = age
+            ni[N_NAGES] += 1
+        if ni[N_HAS_PEPOCH] == 0 or epoch != ni[N_PEPOCH]:
+            if ni[N_HAS_PEPOCH] != 0:
+                ni[N_REENG] = 1
+                ni[N_REENGS] += 1
+            ni[N_HAS_PEPOCH] = 1
+            ni[N_PEPOCH] = epoch
+            ni[N_HAS_PREV] = 0
+        flag = 1 if (row[P_FLAGS] & 1) != 0 else 0
+        if ni[N_EST_HAS] == 0 or flag != ni[N_EST_FLAG] or epoch != ni[N_EST_EPOCH]:
+            # the estop latch changes only when (flag, epoch) differs from the last it was given
+            ni[N_EST_HAS] = 1
+            ni[N_EST_FLAG] = flag
+            ni[N_EST_EPOCH] = epoch
+            e = ni[N_EST_N]
+            slot = e if e < EST_MAX else EST_MAX - 1
+            ni[ni[N_O_EST] + 2 * slot] = flag
+            ni[ni[N_O_EST] + 2 * slot + 1] = epoch
+            ni[N_EST_N] = e + 1
+
+
+@kernel
+def node_supervise(ni, nf, k, estop, own_x, alpha):
+    """The watchdog, safe state, soft-start blend and re-engagement (``Node._peer_for_side``): what the side's
+    law sees of its peer. Returns (EV_* bits, seq, sent tick on this node's clock, position, force, mode);
+    EV_PEER_NONE: no peer sample (the master before any data, in its safe state)."""
+    ev = 0
+    ni[N_ESTOP] = 1 if estop else 0
+    has_msg = ni[N_HAS_LATEST] != 0
+    silent = ni[N_HAS_ARR] == 0 or k - ni[N_ARR] > ni[N_WATCHDOG]
+    fresh = not (silent or estop or ni[N_FORCE_SAFE] != 0 or ni[N_OVERLOAD] != 0)
+    slave = ni[N_SLAVE] != 0
+    msg_pos = nf[F_LAT + Q_POS]
+    msg_force = nf[F_LAT + Q_FORCE]
+    if fresh and ni[N_SAFE] != 0:
+        # leave the safe state: ramp from what the side saw to the live peer signals
+        ni[N_SAFE] = 0
+        ni[N_HAS_RESUME] = 1
+        ni[N_RESUME] = k
+        nf[F_BF_POS] = nf[F_USED_POS]
+        nf[F_BF_F] = nf[F_USED_F]
+        ni[N_REENG] = 0
+        nf[F_GAP0] = nf[F_BF_POS] - msg_pos
+        nf[F_GAP] = nf[F_GAP0]
+    elif fresh and ni[N_REENG] != 0:
+        # a new peer epoch (or data jumping ahead) without a silence: re-engage with the same ramp
+        ni[N_REENG] = 0
+        ni[N_HAS_RESUME] = 1
+        ni[N_RESUME] = k
+        nf[F_BF_POS] = nf[F_USED_POS]
+        nf[F_BF_F] = nf[F_USED_F]
+        nf[F_GAP0] = nf[F_BF_POS] - msg_pos
+        nf[F_GAP] = nf[F_GAP0]
+    elif not fresh and ni[N_SAFE] == 0:
+        ni[N_SAFE] = 1
+        ni[N_SAFE_SINCE] = k
+        ni[N_SAFE_ENTRIES] += 1
+        ev |= EV_SAFE_ENTER
+        ni[N_HAS_HOLD] = 1
+        nf[F_HOLD] = own_x
+        nf[F_BF_POS] = nf[F_USED_POS]
+        nf[F_BF_F] = nf[F_USED_F]
+    if ni[N_SAFE] != 0:
+        if slave:
+            # hold the slave where it is, under its force limit: peer position = own position / alpha
+            hold = (nf[F_HOLD] if ni[N_HAS_HOLD] != 0 else own_x) / alpha
+            pos = hold
+            force = 0.0
+        else:
+            w = min(1.0, (k - ni[N_SAFE_SINCE]) / ni[N_FADE])
+            pos = nf[F_BF_POS]
+            force = (1.0 - w) * nf[F_BF_F]
+    else:
+        pos = msg_pos
+        force = msg_force
+        w = min(1.0, (k - ni[N_RESUME]) / ni[N_RAMP]) if ni[N_HAS_RESUME] != 0 else 1.0
+        if w < 1.0:
+            force = nf[F_BF_F] + w * (force - nf[F_BF_F])
+        if nf[F_GAP] != 0.0:
+            # re-engagement: the gap between what the side saw and the live peer position closes over
+            # ramp_ms, and (slave) no faster than reengage_speed; the peer's own motion passes through
+            g_time = (1.0 - w) * nf[F_GAP0]
+            step = nf[F_RSTEP]
+            if step > 0.0:
+                g = nf[F_GAP]
+                g_rate = g - step if g > step else (g + step if g < -step else 0.0)
+                g = g_time if abs(g_time) >= abs(g_rate) else g_rate
+            else:
+                g = g_time
+            nf[F_GAP] = g
+            pos = pos + g
+    nf[F_USED_POS] = pos
+    nf[F_USED_F] = force
+    if not has_msg and ni[N_SAFE] != 0 and not slave:
+        ev |= EV_PEER_NONE
+    age = (k - ni[N_ARR]) if ni[N_HAS_ARR] != 0 else 0
+    sent_local = k - age - ni[N_LDELAY] - 1
+    rs0 = ni[N_O_RX]
+    seq = ni[rs0 + RX_NEWEST] if ni[rs0 + RX_HAS] != 0 else 0
+    mode = ni[N_LAT + P_MODE] if has_msg else 0
+    if ni[N_OVERLOAD] != 0 and ni[N_BRAKE] != 0:
+        ev |= EV_BRAKE
+    return ev, seq, sent_local, pos, force, mode
+
+
+@kernel
+def node_read(ni, nf, qi, qf, ow, frame, n_in, k, now, estop, poll_due, own_x, alpha):
+    """One tick's read and supervision (``Node.step`` up to the side's step): the overload supervisor, the
+    ``n_in`` frames decoded into the inbox rows (``frame``, if not empty, is the only one, still to be
+    decoded here) through the inline link (if any) into the receiver, the skip-ahead check, then, unless the
+    estop latch must see this tick first (``EV_NEED_ESTOP``: the caller polls and feeds it, then calls
+    :func:`node_supervise`), the supervision. Returns :func:`node_supervise`'s tuple (EV_FAULT_EDGE /
+    EV_GROW / EV_UNDECODED first: nothing done, call again)."""
+    cap = ni[N_CAP]
+    has_link = ni[N_HASLINK] != 0
+    ls = ni[ni[N_O_LS]:ni[N_O_LS] + LK_LEN]
+    if has_link:
+        if k >= ls[LK_FNEXT]:
+            return EV_FAULT_EDGE, 0, 0, 0.0, 0.0, 0
+        if ls[LK_N] + 2 * n_in > cap:
+            return EV_GROW, 0, 0, 0.0, 0.0, 0
+    ii = qi[2 * cap:3 * cap, H_PAY:]
+    iff = qf[2 * cap:3 * cap]
+    if len(frame) > 0 and wire_decode(frame, ni[N_EXPECT], ii[0], iff[0]) != P_OK:
+        return EV_UNDECODED, 0, 0, 0.0, 0.0, 0
+    ev = node_timing(ni, nf, k, False)
+    ni[N_FRAMES] += n_in
+    ni[N_EST_N] = 0
+    if has_link:
+        lf = nf[F_O_LF:F_O_LF + LF_LEN]
+        oi = qi[cap:2 * cap]
+        of = qf[cap:2 * cap]
+        n = lk_step(ls, lf, ow, qi[:cap], qf[:cap], ii, iff, n_in, k, qi[3 * cap:4 * cap, :2], oi, of)
+        _offer_rows(ni, nf, oi[:, H_PAY:], of, n, k, now)
+    else:
+        _offer_rows(ni, nf, ii, iff, n_in, k, now)
+    if ni[N_HAS_ARR] != 0 and ni[N_ARR] == k:
+        # what the side will use now against what it used last: if the sender's tick advanced more than the
+        # watchdog limit beyond the ticks elapsed here, the data jumped ahead: ramp again
+        sent = ni[ni[N_O_RX] + RX_SENT]
+        if ni[N_HAS_PREV] != 0 and (sent - ni[N_PREV_SENT]) - (k - ni[N_PREV_ARR]) > ni[N_WATCHDOG]:
+            ni[N_REENG] = 1
+            ni[N_SKIPS] += 1
+        ni[N_HAS_PREV] = 1
+        ni[N_PREV_SENT] = sent
+        ni[N_PREV_ARR] = k
+    ni[N_TICK] = k
+    if poll_due or ni[N_EST_N] > 0:
+        return ev | EV_NEED_ESTOP, 0, 0, 0.0, 0.0, 0
+    r = node_supervise(ni, nf, k, estop, own_x, alpha)
+    return ev | r[0], r[1], r[2], r[3], r[4], r[5]
+
+
+# ------------------------------------------------------------------------------------- the wire, fast path
+#
+# The frames a node sends (common.messages.encode_*_fields: msgpack, floats as float64) have one layout; the
+# compiled encoder writes exactly msgpack's bytes for it, and the compiled decoder accepts exactly the frames
+# in that layout whose every field common.messages.decode would accept, with the same values. Anything else
+# (another msgpack encoding of the same values, a field out of range, garbage, a signed frame) is left to
+# common.messages.try_decode, the reference decoder, which then gives the reason: the reasons are its own.
+
+MSG_MIN_PAYLOAD, MSG_MAX_FRAME = 13, 512
+_LO_TIME, _HI_TIME, _B_POS, _B_VEL, _B_FORCE, _B_LIMIT = 0.0, 1e10, 1e4, 1e5, 1e6, 1e6
+
+
+@kernel
+def _rd_uint(frame, p, n):
+    """A msgpack unsigned int (fixint or uint8..uint64 <= 2**63 - 1) at ``p``: (value, next p) or (-1, -1)."""
+    if p >= n:
+        return -1, -1
+    c = frame[p]
+    if c <= 0x7f:
+        return np.int64(c), p + 1
+    if c == 0xcc:
+        w = 1
+    elif c == 0xcd:
+        w = 2
+    elif c == 0xce:
+        w = 4
+    elif c == 0xcf:
+        w = 8
+    else:
+        return -1, -1
+    if p + 1 + w > n:
+        return -1, -1
+    if w == 8 and frame[p + 1] >= 0x80:
+        return -1, -1                             # above 2**63 - 1: out_of_range for every int field
+    v = np.int64(0)
+    for i in range(w):
+        v = (v << 8) | np.int64(frame[p + 1 + i])
+    return v, p + 1 + w
+
+
+@kernel
+def _rd_f64(frame, p, n, scratch):
+    """A msgpack float64 at ``p``: (value, next p) or (0.0, -1)."""
+    if p + 9 > n or frame[p] != 0xcb:
+        return 0.0, -1
+    u = np.uint64(0)
+    for i in range(8):
+        u = (u << np.uint64(8)) | np.uint64(frame[p + 1 + i])
+    scratch[0] = u
+    return scratch.view(np.float64)[0], p + 9
+
+
+@kernel
+def wire_decode(frame, expect_tag, ri, rf):
+    """Decode one unsigned frame of the node's layout into the payload row ``ri`` / ``rf``; P_OK if every field
+    is valid (``common.messages.decode`` would accept it with these values), else P_UNDECODED (nothing
+    claimed: the reference decoder decides)."""
+    n = len(frame)
+    if n < MSG_MIN_PAYLOAD or n > MSG_MAX_FRAME:
+        return P_UNDECODED
+    slave = expect_tag == 2
+    if frame[0] != (0x9d if slave else 0x9b) or frame[1] != expect_tag or frame[2] != 0x01:
+        return P_UNDECODED
+    c = frame[3]
+    if 0xa1 <= c <= 0xbf:
+        ln = np.int64(c & 0x1f)
+        p = 4
+    elif c == 0xd9:
+        ln = np.int64(frame[4])
+        p = 5
+    else:
+        return P_UNDECODED
+    if ln < 1 or ln > 64 or p + ln > n:
+        return P_UNDECODED
+    for w in range(8):
+        ri[P_SND + w] = 0
+    for i in range(ln):
+        b = frame[p + i]
+        if b < 0x21 or b > 0x7e:
+            return P_UNDECODED                    # space, control, non-ASCII: bad_sender or malformed there
+        ri[P_SND + i // 8] |= np.int64(b) << (8 * (i % 8))
+    ri[P_SLEN] = ln
+    p += ln
+    epoch, p = _rd_uint(frame, p, n)
+    if p < 0:
+        return P_UNDECODED
+    seq, p = _rd_uint(frame, p, n)
+    if p < 0:
+        return P_UNDECODED
+    sent, p = _rd_uint(frame, p, n)
+    if p < 0:
+        return P_UNDECODED
+    scratch = np.empty(1, np.uint64)
+    t, p = _rd_f64(frame, p, n, scratch)
+    if p < 0 or not (t - t == 0.0 and _LO_TIME <= t <= _HI_TIME):
+        return P_UNDECODED
+    x, p = _rd_f64(frame, p, n, scratch)
+    if p < 0 or not (x - x == 0.0 and -_B_POS <= x <= _B_POS):
+        return P_UNDECODED
+    v, p = _rd_f64(frame, p, n, scratch)
+    if p < 0 or not (v - v == 0.0 and -_B_VEL <= v <= _B_VEL):
+        return P_UNDECODED
+    f, p = _rd_f64(frame, p, n, scratch)
+    if p < 0 or not (f - f == 0.0 and -_B_FORCE <= f <= _B_FORCE):
+        return P_UNDECODED
+    lim = 0.0
+    mode = np.int64(0)
+    if slave:
+        lim, p = _rd_f64(frame, p, n, scratch)
+        if p < 0 or not (lim - lim == 0.0 and 0.0 <= lim <= _B_LIMIT):
+            return P_UNDECODED
+        mode, p = _rd_uint(frame, p, n)
+        if p < 0 or mode > 3:
+            return P_UNDECODED
+    flags, p = _rd_uint(frame, p, n)
+    if p < 0 or flags > 65535 or p != n:
+        return P_UNDECODED
+    ri[P_REASON] = P_OK
+    ri[P_EPOCH] = epoch
+    ri[P_SEQ] = seq
+    ri[P_SENT] = sent
+    ri[P_MODE] = mode
+    ri[P_FLAGS] = flags
+    rf[Q_TIME] = t
+    rf[Q_POS] = x
+    rf[Q_VEL] = v
+    rf[Q_FORCE] = f
+    rf[Q_LIMIT] = lim
+    return P_OK
+
+
+@kernel
+def _wr_uint(buf, p, v):
+    """msgpack's shortest encoding of the int ``v`` >= 0 (as msgpack.packb writes a Python int)."""
+    if v <= 0x7f:
+        buf[p] = v
+        return p + 1
+    if v <= 0xff:
+        buf[p] = 0xcc
+        w = 1
+    elif v <= 0xffff:
+        buf[p] = 0xcd
+        w = 2
+    elif v <= 0xffffffff:
+        buf[p] = 0xce
+        w = 4
+    else:
+        buf[p] = 0xcf
+        w = 8
+    for i in range(w):
+        buf[p + w - i] = (v >> (8 * i)) & 0xff
+    return p + 1 + w
+
+
+@kernel
+def _wr_f64(buf, p, x, scratch):
+    scratch[0] = x
+    u = scratch.view(np.uint64)[0]
+    buf[p] = 0xcb
+    for i in range(8):
+        buf[p + 8 - i] = (u >> np.uint64(8 * i)) & np.uint64(0xff)
+    return p + 9
+
+
+@kernel
+def _clamp(v, bound):
+    """A signal the wire format accepts: finite and within +-bound (a non-finite value is sent as 0)."""
+    if v != v or v == np.inf or v == -np.inf:
+        return 0.0
+    return bound if v > bound else (-bound if v < -bound else v)
+
+
+@kernel
+def node_write(ni, nf, buf, k, now, pos, vel, force, mode):
+    """This side's message of tick ``k`` (``Node._write``): the next sequence number, the estop and safe-state
+    flags, the clamped signals, into ``buf`` as the bytes ``common.messages.encode_*_fields`` makes (unsigned);
+    returns the frame's length."""
+    ni[N_SEQ] += 1
+    ni[N_SENT] += 1
+    slave = ni[N_SLAVE] != 0
+    safe = ni[N_SAFE] != 0
+    flags = (1 if ni[N_ESTOP] != 0 else 0) | (2 if safe else 0)
+    buf[0] = 0x9d if slave else 0x9b
+    buf[1] = 2 if slave else 1
+    buf[2] = 1
+    ln = ni[N_OSND_LEN]
+    if ln <= 31:
+        buf[3] = 0xa0 | ln
+        p = 4
+    else:
+        buf[3] = 0xd9
+        buf[4] = ln
+        p = 5
+    o = ni[N_O_OSND]
+    for i in range(ln):
+        buf[p + i] = ni[o + i]
+    p += ln
+    p = _wr_uint(buf, p, ni[N_EPOCH_OWN])
+    p = _wr_uint(buf, p, ni[N_SEQ])
+    p = _wr_uint(buf, p, k)
+    scratch = np.empty(1, np.float64)
+    p = _wr_f64(buf, p, now, scratch)
+    p = _wr_f64(buf, p, _clamp(pos, 1e4), scratch)
+    p = _wr_f64(buf, p, _clamp(vel, 1e5), scratch)
+    p = _wr_f64(buf, p, _clamp(force, 1e6), scratch)
+    if slave:
+        p = _wr_f64(buf, p, nf[F_FLIMIT], scratch)
+        p = _wr_uint(buf, p, 3 if safe else mode)
+    p = _wr_uint(buf, p, flags)
+    return p

@@ -335,9 +335,9 @@ class LinkState:
     __slots__ = ("params", "effective", "ls", "lf", "ow", "hi", "hf", "sch", "out_i", "out_f", "store",
                  "_edges", "_in_i", "_in_f")
 
-    def __init__(self, n_int: int = 0, n_float: int = 0, capacity: int = 64, ls=None) -> None:
+    def __init__(self, n_int: int = 0, n_float: int = 0, capacity: int = 64, ls=None, lf=None) -> None:
         self.ls = np.zeros(K.LK_LEN, np.int64) if ls is None else ls
-        self.lf = np.zeros(K.LF_LEN)
+        self.lf = np.zeros(K.LF_LEN) if lf is None else lf
         self.ow = np.zeros((1, 2), np.int64)
         self.hi = np.zeros((capacity, K.H_PAY + n_int), np.int64)
         self.hf = np.zeros((capacity, n_float))
@@ -418,15 +418,17 @@ def seed_state(ls: np.ndarray, seed: int) -> None:
     ls[K.LK_MT:K.LK_MT + K.MT_LEN] = random.Random(seed).getstate()[1]
 
 
-def init_state(params: LinkParams, seed: int = 0, n_int: int = 0, n_float: int = 0, ls=None) -> LinkState:
+def init_state(params: LinkParams, seed: int = 0, n_int: int = 0, n_float: int = 0, ls=None, lf=None) -> LinkState:
     """A fresh state for ``params`` with an RNG seeded by ``seed`` (an int): empty queue, zero counters,
     Gilbert-Elliott chain drawn from its stationary distribution (if the chain is configured). ``n_int`` /
     ``n_float``: payload columns of the queue (0: opaque messages kept in ``store``); ``ls``: an int64 array
-    of ``LK_LEN`` to hold the state in (a view into a caller's state, e.g. the node's)."""
+    of ``LK_LEN`` (``lf``: float64 of ``LF_LEN``) to hold the state in (views into a caller's state, e.g. the
+    node's)."""
     if isinstance(seed, bool) or not isinstance(seed, int):
         raise ConfigError(f"link seed: expected an integer, got {seed!r}")
-    s = LinkState(n_int, n_float, ls=ls)
+    s = LinkState(n_int, n_float, ls=ls, lf=lf)
     s.ls[:] = 0
+    s.lf[:] = 0.0
     seed_state(s.ls, seed)
     s.ls[K.LK_LAST] = -1
     s.ls[K.LK_FIFO] = 1

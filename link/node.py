@@ -26,6 +26,15 @@ optionally the inline link model that impairs what this node receives. Each tick
 4. **write**: encode and publish this side's message every ``exchange_every`` ticks;
 5. telemetry goes into a preallocated recorder (if any).
 
+Compiled (issue 10): the policy of steps 1-5 is :mod:`link.kernels` (``node_read``: the overload supervisor,
+the inline link, the receiver and the read bookkeeping; ``node_supervise``: watchdog, safe state, ramps and
+re-engagement; ``node_write``: the frame's bytes; ``wire_decode``: the frames in the layout this node sends)
+over the state arrays ``ni`` / ``nf`` / ``qi`` / ``qf`` whose layout that module gives. What stays Python is
+what must: the transport, the bytes at the boundary, the HMAC, frames outside the fast layout (decoded by
+:func:`common.messages.try_decode`, which names the reject reasons), the estop channel and latch, the side's
+step, the recorder and the summary. A later compiled driver calls the side's kernel between ``node_read``
+(or ``node_supervise``) and ``node_write`` with the same arrays.
+
 After an overrun (the clock reports more than one elapsed tick) the missed ticks are integrated with the held
 input (``side.hold_step``), as a real plant would move, and the control resumes at the current tick.
 
@@ -36,18 +45,17 @@ own clock as ticks since arrival plus the inline delay plus one tick, which is w
 from __future__ import annotations
 
 import dataclasses
-import math
 import os
 import time
 
 import numpy as np
 
 from common.bilateral import PeerSample
-from common.messages import (MasterMsg, RejectCounter, SlaveMsg, encode_master_fields, encode_slave_fields,
-                             try_decode)
+from common.messages import REASONS, MasterMsg, RejectCounter, SlaveMsg, _mac, try_decode
 from common.params import Params, param
+from link import kernels as K
 from link.estop import EstopLatch
-from link.model import Link, LinkParams
+from link.model import LinkParams, LinkState, _advance_faults, init_state
 from link.receiver import Receiver, ReceiverParams
 
 
@@ -105,11 +113,23 @@ class NodeParams(Params):
                            choices=("inline", "relay"))
 
 
-_AGE_RING = 1 << 20      # the last ~100 s of one-way ages at 10 kHz (8 MB)
+_AGE_RING = K.AGE_RING   # the last ~100 s of one-way ages at 10 kHz (8 MB)
+_SAFE_REASONS = ("shutdown", "emergency stop", "overload", "no peer yet", "peer silent")
+_REASON_INDEX = {r: i for i, r in enumerate(REASONS)}
+_Q0 = 64                  # initial queue rows (grown when a tick could overflow them)
+_PAY_W = K.H_PAY + K.P_LEN
+_NO_FRAME = b""
+_EV_PYTHON = K.EV_OV_ENTER | K.EV_RESTART_LAW | K.EV_SAFE_ENTER     # events the Python around the kernels acts on
 
 
 def _epoch() -> int:
     return time.time_ns() & ((1 << 62) - 1)
+
+
+def _sender_words(b: bytes) -> list[int]:
+    """A sender's bytes as the payload row's 8 little-endian words (as :func:`link.kernels.wire_decode`)."""
+    b = b.ljust(64, b"\0")
+    return [int.from_bytes(b[8 * w:8 * w + 8], "little") for w in range(8)]
 
 
 class Node:
@@ -129,257 +149,315 @@ class Node:
         self.sender = sender or role
         self.epoch = _epoch()
         self.expect = SlaveMsg if role == "master" else MasterMsg
-        self.link = Link(link_in, seed=seed) if (link_in is not None and params.placement == "inline") else None
-        self.link_delay_ticks = link_in.delay_ticks if self.link is not None else 0
-        # a peer's epoch is its start time (ns): a replay of an earlier run's frames (an older epoch) never
-        # takes over; a restart after the wall clock stepped back is rejected until this side restarts too
-        self.receiver = Receiver(ReceiverParams(epoch_rule="increases"))
-        self.rejects = RejectCounter()
+        self._tag = 2 if role == "master" else 1
         self.recorder = recorder
-        self.seq = 0
-        self.tick = 0
-        self.sent = 0
-        self.received_frames = 0
-        self.last_arrival_tick: int | None = None
+        has_link = link_in is not None and params.placement == "inline"
         self.watchdog_ticks = max(1, int(round(params.watchdog_ms * 1e-3 / dt_s)))
         self.fade_ticks = max(1, int(round(params.fade_ms * 1e-3 / dt_s)))
         self.ramp_ticks = max(1, int(round(params.ramp_ms * 1e-3 / dt_s)))
-        self.safe = True              # no peer yet: start in the safe state, ramp in on first data
-        self.safe_since = 0
-        self.resume_tick: int | None = None
-        self.safe_entries = 0
-        self.safe_entry_ticks: list[int] = []
-        self.hold_position: float | None = None
-        self.last_peer: PeerSample | None = None
-        self.blend_from = (0.0, 0.0)  # peer (position, force) the side saw when the ramp started
-        self.used = (0.0, 0.0)
-        # one-way ages (s) of accepted messages (same-host clocks): a preallocated ring, no growth in the loop
-        self._ages = np.empty(_AGE_RING)
-        self._n_ages = 0
+        self.estop_poll_ticks = max(1, int(round(params.estop_poll_ms * 1e-3 / dt_s)))
+        win = max(1, int(round(params.overload_window_ms * 1e-3 / dt_s)))
+        max_gap = max(1, int(round(params.overload_max_gap_ms * 1e-3 / dt_s)))
+        timeout_gap = side.drive.timeout_ticks if hasattr(side, "drive") else max_gap
+        # a peer's epoch is its start time (ns): a replay of an earlier run's frames (an older epoch) never
+        # takes over; a restart after the wall clock stepped back is rejected until this side restarts too
+        rp = ReceiverParams(epoch_rule="increases")
+        own = self.sender.encode()
+        # ---- the int state: header, then the regions at the offsets it records
+        sizes = [(K.N_O_RX, K.RX_LEN), (K.N_O_SEEN, rp.seq_window), (K.N_O_RET, max(1, rp.retired_epochs_kept)),
+                 (K.N_O_LS, K.LK_LEN), (K.N_O_MISS, win), (K.N_O_TO, win + 1), (K.N_O_REJ, len(REASONS)),
+                 (K.N_O_SR, K.N_REASONS_SAFE), (K.N_O_SRF, K.N_REASONS_SAFE), (K.N_O_EST, 2 * K.EST_MAX),
+                 (K.N_O_PSND, 8), (K.N_O_OSND, max(1, len(own)))]
+        off = K.N_HEADER
+        offsets = {}
+        for slot, n in sizes:
+            offsets[slot] = off
+            off += n
+        ni = self.ni = np.zeros(off, np.int64)
+        for slot, o in offsets.items():
+            ni[slot] = o
+        ni[K.N_O_END] = off
+        nf = self.nf = np.zeros(K.F_O_AGES + _AGE_RING)
+        ni[K.N_SLAVE] = role == "slave"
+        ni[K.N_WATCHDOG], ni[K.N_FADE], ni[K.N_RAMP] = self.watchdog_ticks, self.fade_ticks, self.ramp_ticks
+        ni[K.N_EXCH], ni[K.N_WIN], ni[K.N_MAXGAP], ni[K.N_TOGAP] = params.exchange_every, win, max_gap, timeout_gap
+        ni[K.N_RECOVER] = int(round(params.overload_recover_ms * 1e-3 / dt_s))
+        ni[K.N_MAXTO] = params.overload_max_timeouts
+        ni[K.N_BRAKE] = params.overload_action == "brake"
+        ni[K.N_HASLINK] = has_link
+        ni[K.N_EXPECT] = self._tag
+        ni[K.N_EPOCH_OWN] = self.epoch
+        ni[K.N_OSND_LEN] = len(own)
+        ni[offsets[K.N_O_OSND]:offsets[K.N_O_OSND] + len(own)] = list(own)
+        ni[K.N_SAFE] = 1              # no peer yet: start in the safe state, ramp in on first data
+        ni[K.N_SAFE_REASON] = 3
+        nf[K.F_ENTER] = params.overload_enter_fraction * win
+        nf[K.F_EXIT] = params.overload_exit_fraction * win
+        nf[K.F_RSTEP] = params.reengage_speed_rad_s * dt_s if role == "slave" else 0.0
         self.force_limit = float(min(max(getattr(side, "force_limit", 0.0), 0.0), 1e6))
+        nf[K.F_FLIMIT] = self.force_limit
+        self._win = win
+        # ---- the receiver and the inline link, over views of that state
+        o_rx, o_seen, o_ret, o_ls = (offsets[K.N_O_RX], offsets[K.N_O_SEEN], offsets[K.N_O_RET],
+                                     offsets[K.N_O_LS])
+        self.receiver = Receiver.over(rp, ni[o_rx:o_rx + K.RX_LEN], ni[o_seen:o_ret], ni[o_ret:o_ls])
+        self._lstate: LinkState | None = None
+        if has_link:
+            self._lstate = init_state(link_in, seed=seed, n_int=K.P_LEN, n_float=K.Q_LEN,
+                                      ls=ni[o_ls:o_ls + K.LK_LEN], lf=nf[K.F_O_LF:K.F_O_LF + K.LF_LEN])
+        self.link_delay_ticks = link_in.delay_ticks if has_link else 0
+        ni[K.N_LDELAY] = self.link_delay_ticks
+        self._ow = self._lstate.ow if has_link else np.zeros((1, 2), np.int64)
+        self._alloc(_Q0)
+        self._buf = np.zeros(K.MSG_MAX_FRAME, np.uint8)
+        self._mv = memoryview(self._buf)
         # emergency stop: a link.estop.Estop (latch + channel), or just a latch fed by the peer's flag
         self.estop_ctl = estop
         self.estop_latch = estop.latch if estop is not None else EstopLatch()
-        self.estop_poll_ticks = max(1, int(round(params.estop_poll_ms * 1e-3 / dt_s)))
-        self.estop = False            # the latch's state this tick (sent as the estop flag)
-        self.force_safe = False       # set by the process while it shuts down
-        self._peer_epoch: int | None = None
-        self._reengage = False        # the peer restarted (new epoch) while data stayed fresh: ramp again
-        self.reengagements = 0
-        self.skip_aheads = 0          # accepted messages whose delay dropped by more than the watchdog limit
-        self._prev_sent_tick: int | None = None
-        self._prev_arrival: int | None = None
-        self._gap0 = 0.0              # re-engagement: used minus live peer position when the ramp started
-        self._gap = 0.0               # ... and now (0 once re-engaged)
-        self.reengage_step = params.reengage_speed_rad_s * dt_s if role == "slave" else 0.0
-        # overload supervisor: a ring of per-tick miss flags over overload_window_ms
-        self._win = max(1, int(round(params.overload_window_ms * 1e-3 / dt_s)))
-        self._misses = bytearray(self._win)
-        self._n_miss = 0
-        self._missed_run = 0           # consecutive missed ticks so far
-        self._enter_misses = params.overload_enter_fraction * self._win
-        self._exit_misses = params.overload_exit_fraction * self._win
-        self._max_gap = max(1, int(round(params.overload_max_gap_ms * 1e-3 / dt_s)))
-        self._timeout_gap = side.drive.timeout_ticks if hasattr(side, "drive") else self._max_gap
-        self._timeouts: list[int] = []          # ticks at which overruns past the drive's timeout ended
-        self._recover_ticks = int(round(params.overload_recover_ms * 1e-3 / dt_s))
-        self.overload = False
-        self._calm_since = 0
+        self.safe_entry_ticks: list[int] = []
         self.overload_entries: list[dict] = []
-        self.overload_ticks = 0
-        self.safe_reason = "no peer yet"
-        self.safe_ticks_by_reason: dict[str, int] = {}
+
+    # -- state arrays ------------------------------------------------------------------------------------
+    def _alloc(self, cap: int) -> None:
+        """Queue arrays of ``cap`` rows per region (the link's heap kept)."""
+        old = getattr(self, "qi", None)
+        qi = np.zeros((4 * cap, _PAY_W), np.int64)
+        qf = np.zeros((4 * cap, K.Q_LEN))
+        if old is not None:
+            c0 = int(self.ni[K.N_CAP])
+            n = int(self.ni[self.ni[K.N_O_LS] + K.LK_N])
+            qi[:n] = old[:n]
+            qf[:n] = self.qf[:n]
+        self.qi, self.qf = qi, qf
+        self.ni[K.N_CAP] = cap
+        if self._lstate is not None:           # the link state's views of the node's queue
+            s = self._lstate
+            s.hi, s.hf = qi[:cap], qf[:cap]
+
+    def _grow(self, need: int) -> None:
+        cap = int(self.ni[K.N_CAP])
+        while cap < need:
+            cap *= 2
+        self._alloc(cap)
 
     # -- read --------------------------------------------------------------------------------------------
-    def _read(self, k: int) -> None:
-        frames = self.transport.drain()
-        self.received_frames += len(frames)
-        if self.link is not None:
-            frames = self.link.step(frames, k)
-        now = time.monotonic() if frames else 0.0    # a clock read only on ticks that received something
-        for f in frames:
-            msg, reason = try_decode(f, self.expect, self.key)
-            if msg is None:
-                self.rejects.add(reason)
+    def _decode(self, frames: list) -> None:
+        """Decode this tick's frames into the inbox rows: the compiled fast path for the layout nodes send,
+        :func:`common.messages.try_decode` (reasons and all) for everything else."""
+        n = len(frames)
+        cap = int(self.ni[K.N_CAP])
+        if n > cap:
+            self._grow(n)
+            cap = int(self.ni[K.N_CAP])
+        qi, qf = self.qi, self.qf
+        base = 2 * cap
+        key = self.key
+        for j, f in enumerate(frames):
+            ri, rf = qi[base + j, K.H_PAY:], qf[base + j]
+            if key is None and type(f) is bytes and K.wire_decode(f, self._tag, ri, rf) == K.P_OK:
                 continue
-            if self.receiver.offer(msg):
-                self.last_arrival_tick = k
-                age = now - msg.send_time_s
-                if age >= 0.0:
-                    self._ages[self._n_ages % _AGE_RING] = age
-                    self._n_ages += 1
-                if msg.epoch != self._peer_epoch:
-                    if self._peer_epoch is not None:
-                        self._reengage = True
-                        self.reengagements += 1
-                    self._peer_epoch = msg.epoch
-                    self._prev_sent_tick = None
-                self.estop_latch.peer_flag(msg.estop, msg.epoch, k, now)
-        if self.last_arrival_tick == k:
-            # what the side will use now against what it used last: if the sender's tick advanced more than the
-            # watchdog limit beyond the ticks elapsed here, the data jumped ahead (a long delay ended and the
-            # queued samples arrived together or were skipped): the peer may have moved far, so ramp again
-            latest = self.receiver.latest
-            if self._prev_sent_tick is not None and \
-                    (latest.sent_tick - self._prev_sent_tick) - (k - self._prev_arrival) > self.watchdog_ticks:
-                self._reengage = True
-                self.skip_aheads += 1
-            self._prev_sent_tick, self._prev_arrival = latest.sent_tick, k
+            msg, reason = try_decode(f, self.expect, key)
+            if msg is None:
+                ri[K.P_REASON] = _REASON_INDEX[reason]
+                continue
+            snd = msg.sender.encode()
+            ri[K.P_REASON] = K.P_OK
+            ri[K.P_EPOCH], ri[K.P_SEQ], ri[K.P_SENT] = msg.epoch, msg.seq, msg.sent_tick
+            ri[K.P_MODE] = getattr(msg, "mode", 0)
+            ri[K.P_FLAGS] = msg.flags
+            ri[K.P_SLEN] = len(snd)
+            ri[K.P_SND:K.P_SND + 8] = _sender_words(snd)
+            rf[K.Q_TIME], rf[K.Q_POS], rf[K.Q_VEL], rf[K.Q_FORCE] = (msg.send_time_s, msg.position,
+                                                                     msg.velocity, msg.force)
+            rf[K.Q_LIMIT] = getattr(msg, "force_limit", 0.0)
+
+    def _estop_tick(self, k: int, now: float) -> bool:
+        """The latch sees this tick's accepted peer flags (the changes only), then the channel is polled."""
+        ni = self.ni
+        n = int(ni[K.N_EST_N])
+        if n:
+            o = int(ni[K.N_O_EST])
+            latch = self.estop_latch
+            for e in range(min(n, K.EST_MAX)):
+                latch.peer_flag(bool(ni[o + 2 * e]), int(ni[o + 2 * e + 1]), k, now)
         if self.estop_ctl is not None and k % self.estop_poll_ticks == 0:
             self.estop_ctl.poll(k)
-        self.estop = self.estop_latch.active
+        return self.estop_latch.active
 
-    # -- overload supervisor -----------------------------------------------------------------------------
-    def _timing(self, k: int, missed: bool) -> None:
-        """Count this tick in the miss window (and in the safe state's time by reason); enter or leave the
-        overload safe state."""
-        if self.safe:
-            r = ("shutdown" if self.force_safe else "emergency stop" if self.estop else "overload" if self.overload
-                 else "no peer yet" if self.last_arrival_tick is None else "peer silent")
-            self.safe_reason = r
-            self.safe_ticks_by_reason[r] = self.safe_ticks_by_reason.get(r, 0) + 1
-        i = k % self._win
-        m = 1 if missed else 0
-        self._n_miss += m - self._misses[i]
-        self._misses[i] = m
-        if not missed and self._missed_run > self._timeout_gap:
-            self._timeouts.append(k)
-        self._missed_run = self._missed_run + 1 if missed else 0
-        while self._timeouts and k - self._timeouts[0] >= self._win:
-            self._timeouts.pop(0)
-        if not self.overload:
-            if self._n_miss > self._enter_misses or self._missed_run > self._max_gap or \
-                    len(self._timeouts) > self.p.overload_max_timeouts:
-                self.overload = True
-                self._calm_since = k
-                self.overload_entries.append({
-                    "tick": k, "missed_fraction": self._n_miss / self._win, "gap_ms": self._missed_run * self.dt * 1e3})
-        else:
-            self.overload_ticks += 1
-            if self._n_miss > self._exit_misses or self._missed_run > self._timeout_gap or self._timeouts:
-                self._calm_since = k
-            elif k - self._calm_since >= self._recover_ticks:
-                self.overload = False
-                if self.p.overload_action == "brake":
-                    self.side.restart_law()
-
-    # -- watchdog and blending ---------------------------------------------------------------------------
-    def _peer_for_side(self, k: int) -> PeerSample | None:
-        msg = self.receiver.latest
-        silent = self.last_arrival_tick is None or k - self.last_arrival_tick > self.watchdog_ticks
-        fresh = not (silent or self.estop or self.force_safe or self.overload)
-        own_x = self.side.x_meas
-        if fresh and self.safe:
-            # leave the safe state: ramp from what the side saw to the live peer signals
-            self.safe = False
-            self.resume_tick = k
-            self.blend_from = self.used
-            self._reengage = False
-            self._gap0 = self._gap = self.blend_from[0] - msg.position
-        elif fresh and self._reengage:
-            # a new peer epoch (or data jumping ahead) without a silence: re-engage with the same ramp
-            self._reengage = False
-            self.resume_tick = k
-            self.blend_from = self.used
-            self._gap0 = self._gap = self.blend_from[0] - msg.position
-        elif not fresh and not self.safe:
-            self.safe = True
-            self.safe_since = k
-            self.safe_entries += 1
+    def _events(self, ev: int, k: int) -> None:
+        if ev & K.EV_OV_ENTER:
+            ni = self.ni
+            n_miss, run = int(ni[K.N_NMISS]), int(ni[K.N_MRUN])
+            self.overload_entries.append({"tick": k, "missed_fraction": n_miss / self._win,
+                                          "gap_ms": run * self.dt * 1e3})
+        if ev & K.EV_RESTART_LAW:
+            self.side.restart_law()
+        if ev & K.EV_SAFE_ENTER:
             self.safe_entry_ticks.append(k)
-            self.hold_position = own_x
-            self.blend_from = self.used
-        alpha = getattr(self.side, "alpha", 1.0)
-        if self.safe:
-            if self.role == "slave":
-                # hold the slave where it is, under its force limit: peer position = own position / alpha
-                hold = (self.hold_position if self.hold_position is not None else own_x) / alpha
-                pos, force = hold, 0.0
-            else:
-                w = min(1.0, (k - self.safe_since) / self.fade_ticks)
-                pos = self.blend_from[0]
-                force = (1.0 - w) * self.blend_from[1]
-        else:
-            pos, force = msg.position, msg.force
-            w = min(1.0, (k - self.resume_tick) / self.ramp_ticks) if self.resume_tick is not None else 1.0
-            if w < 1.0:
-                force = self.blend_from[1] + w * (force - self.blend_from[1])
-            if self._gap != 0.0:
-                # re-engagement: the gap between what the side saw and the live peer position closes over
-                # ramp_ms, and (slave) no faster than reengage_speed; the peer's own motion passes through
-                g_time = (1.0 - w) * self._gap0
-                step = self.reengage_step
-                if step > 0.0:
-                    g = self._gap
-                    g_rate = g - step if g > step else (g + step if g < -step else 0.0)
-                    g = g_time if abs(g_time) >= abs(g_rate) else g_rate
-                else:
-                    g = g_time
-                self._gap = g
-                pos = pos + g
-        self.used = (pos, force)
-        if msg is None and self.safe and self.role == "master":
-            return None
-        age = (k - self.last_arrival_tick) if self.last_arrival_tick is not None else 0
-        sent_tick_local = k - age - self.link_delay_ticks - 1
-        mode = getattr(msg, "mode", 0) if msg is not None else 0
-        return PeerSample(self.receiver.newest_seq or 0, sent_tick_local, pos, 0.0, force, mode)
 
     # -- one tick ----------------------------------------------------------------------------------------
     def step(self, k: int) -> None:
-        self._timing(k, False)
-        self._read(k)
-        peer = self._peer_for_side(k)
-        if self.overload and self.p.overload_action == "brake":
+        frames = self.transport.drain()
+        n = len(frames)
+        frame = _NO_FRAME
+        if n == 1 and self.key is None and type(frames[0]) is bytes:
+            frame = frames[0]            # decoded by node_read itself (the fast path), else by _decode below
+        elif n:
+            self._decode(frames)
+        side = self.side
+        now = time.monotonic()
+        poll = self.estop_ctl is not None and k % self.estop_poll_ticks == 0
+        alpha = getattr(side, "alpha", 1.0)
+        r = K.node_read(self.ni, self.nf, self.qi, self.qf, self._ow, frame, n, k, now, self.estop_latch.active,
+                        poll, side.x_meas, alpha)
+        while r[0] < 0:
+            if r[0] == K.EV_FAULT_EDGE:
+                _advance_faults(self._lstate, k)
+            elif r[0] == K.EV_GROW:
+                self._grow(int(self.ni[self.ni[K.N_O_LS] + K.LK_N]) + 2 * n)
+                if frame is _NO_FRAME:
+                    self._decode(frames)
+            else:
+                frame = _NO_FRAME
+                self._decode(frames)
+            r = K.node_read(self.ni, self.nf, self.qi, self.qf, self._ow, frame, n, k, now,
+                            self.estop_latch.active, poll, side.x_meas, alpha)
+        ev = r[0]
+        if ev & K.EV_NEED_ESTOP:
+            self._events(ev, k)
+            r = K.node_supervise(self.ni, self.nf, k, self._estop_tick(k, now), side.x_meas, alpha)
+            ev = r[0]
+        if ev & _EV_PYTHON:
+            self._events(ev, k)
+        peer = None if ev & K.EV_PEER_NONE else PeerSample(r[1], r[2], r[3], 0.0, r[4], r[5])
+        if ev & K.EV_BRAKE:
             # the overload safe state: no law runs, the drive brakes; the side still reports where it is
-            self.side.hold_step(k, brake=True)
-            out = PeerSample(self.side.seq, k, self.side.x_meas, 0.0, self.side.f_hat, 3)
+            side.hold_step(k, brake=True)
+            out = PeerSample(side.seq, k, side.x_meas, 0.0, side.f_hat, 3)
         else:
-            out = self.side.step(k, peer)
+            out = side.step(k, peer)
         if k % self.p.exchange_every == 0:
-            self._write(k, out)
+            n = K.node_write(self.ni, self.nf, self._buf, k, time.monotonic(), out.position, out.velocity,
+                             out.force, int(out.mode))
+            frame = self._mv[:n].tobytes()
+            if self.key is not None:
+                frame += _mac(self.key, frame)
+            self.transport.publish(frame)
         if self.recorder is not None:
             self.recorder(self, k, out, peer)
-        self.tick = k
 
     def hold_step(self, k: int) -> None:
         """A missed tick: the plant moves on with the held input (the drive's watchdog permitting; braking in
         the overload safe state), nothing is read or sent; the miss counts toward the overload supervisor."""
-        self._timing(k, True)
+        ev = K.node_timing(self.ni, self.nf, k, True)
+        if ev:
+            self._events(ev, k)
         self.side.hold_step(k, brake=self.overload and self.p.overload_action == "brake")
 
-    def _write(self, k: int, out: PeerSample) -> None:
-        self.seq += 1
-        flags = (1 if self.estop else 0) | (2 if self.safe else 0)
-        if self.role == "master":
-            frame = encode_master_fields(self.sender, self.epoch, self.seq, k, time.monotonic(),
-                                         _clamp(out.position, 1e4), _clamp(out.velocity, 1e5),
-                                         _clamp(out.force, 1e6), flags, self.key)
-        else:
-            frame = encode_slave_fields(self.sender, self.epoch, self.seq, k, time.monotonic(),
-                                        _clamp(out.position, 1e4), _clamp(out.velocity, 1e5),
-                                        _clamp(out.force, 1e6), self.force_limit, 3 if self.safe else int(out.mode),
-                                        flags, self.key)
-        self.transport.publish(frame)
-        self.sent += 1
+    # -- the state, by name ------------------------------------------------------------------------------
+    def _flag(slot: int, doc: str) -> property:          # noqa: N805  (a helper of the class body)
+        return property(lambda self: bool(self.ni[slot]), doc=doc)
+
+    def _int(slot: int, doc: str) -> property:           # noqa: N805
+        return property(lambda self: int(self.ni[slot]), doc=doc)
+
+    def _opt(has: int, slot: int, doc: str) -> property:  # noqa: N805
+        return property(lambda self: int(self.ni[slot]) if self.ni[has] else None, doc=doc)
+
+    safe = _flag(K.N_SAFE, "in the safe state this tick")
+    overload = _flag(K.N_OVERLOAD, "in the overload safe state")
+    estop = _flag(K.N_ESTOP, "the estop latch's state this tick (sent as the estop flag)")
+    tick = _int(K.N_TICK, "the last tick stepped")
+    seq = _int(K.N_SEQ, "the last sequence number sent")
+    sent = _int(K.N_SENT, "messages published")
+    received_frames = _int(K.N_FRAMES, "frames drained from the transport")
+    safe_since = _int(K.N_SAFE_SINCE, "tick the safe state was last entered")
+    safe_entries = _int(K.N_SAFE_ENTRIES, "safe-state entries after the first data")
+    reengagements = _int(K.N_REENGS, "re-engagements on a new peer epoch")
+    skip_aheads = _int(K.N_SKIPS, "accepted messages whose delay dropped by more than the watchdog limit")
+    overload_ticks = _int(K.N_OV_TICKS, "ticks in the overload safe state")
+    last_arrival_tick = _opt(K.N_HAS_ARR, K.N_ARR, "tick the last peer message was accepted (None: never)")
+    resume_tick = _opt(K.N_HAS_RESUME, K.N_RESUME, "tick the last ramp started (None: never)")
+    del _flag, _int, _opt
+
+    @property
+    def force_safe(self) -> bool:
+        """Set by the process while it shuts down: the side goes to its safe state."""
+        return bool(self.ni[K.N_FORCE_SAFE])
+
+    @force_safe.setter
+    def force_safe(self, value: bool) -> None:
+        self.ni[K.N_FORCE_SAFE] = bool(value)
+
+    @property
+    def used(self) -> tuple[float, float]:
+        """The peer (position, force) the side's law used this tick."""
+        return float(self.nf[K.F_USED_POS]), float(self.nf[K.F_USED_F])
+
+    @property
+    def blend_from(self) -> tuple[float, float]:
+        """The peer (position, force) the side saw when the last ramp or fade started."""
+        return float(self.nf[K.F_BF_POS]), float(self.nf[K.F_BF_F])
+
+    @property
+    def hold_position(self) -> float | None:
+        """The slave's own position when it last entered the safe state (None: never)."""
+        return float(self.nf[K.F_HOLD]) if self.ni[K.N_HAS_HOLD] else None
+
+    @property
+    def _gap(self) -> float:
+        return float(self.nf[K.F_GAP])
+
+    @property
+    def _reengage(self) -> bool:
+        return bool(self.ni[K.N_REENG])
+
+    @property
+    def safe_reason(self) -> str:
+        return _SAFE_REASONS[int(self.ni[K.N_SAFE_REASON])]
+
+    @property
+    def safe_ticks_by_reason(self) -> dict[str, int]:
+        """Ticks spent in the safe state by reason, in the order the reasons first occurred."""
+        ni = self.ni
+        o, f = int(ni[K.N_O_SR]), int(ni[K.N_O_SRF])
+        seen = [(int(ni[f + i]), i) for i in range(K.N_REASONS_SAFE) if ni[o + i]]
+        return {_SAFE_REASONS[i]: int(ni[o + i]) for _, i in sorted(seen)}
+
+    @property
+    def rejects(self) -> RejectCounter:
+        """Rejected frames by reason (a fresh :class:`common.messages.RejectCounter` of the counts)."""
+        rc = RejectCounter()
+        o = int(self.ni[K.N_O_REJ])
+        for i, reason in enumerate(REASONS):
+            for _ in range(int(self.ni[o + i])):
+                rc.add(reason)
+        return rc
+
+    @property
+    def link(self):
+        """The inline link's state (:class:`link.model.LinkState`; None without one)."""
+        return self._lstate
 
     # -- reporting ---------------------------------------------------------------------------------------
     def summary(self) -> dict:
-        ages = np.sort(self._ages[:min(self._n_ages, _AGE_RING)])
+        n_ages = int(self.ni[K.N_NAGES])
+        ages = np.sort(self.nf[K.F_O_AGES:K.F_O_AGES + min(n_ages, _AGE_RING)])
 
         def q(p):
             return float(ages[min(len(ages) - 1, int(p * len(ages)))]) if len(ages) else None
 
         r = self.receiver.counters()
+        rej = self.rejects
         return {
             "role": self.role, "pid": os.getpid(), "epoch": self.epoch, "ticks": self.tick + 1,
             "messages_sent": self.sent, "messages_received": r["accepted"], "frames_received": self.received_frames,
-            "messages_rejected": self.rejects.total, "rejected_by_reason": {k: v for k, v in self.rejects.as_dict().items() if v},
+            "messages_rejected": rej.total, "rejected_by_reason": {k: v for k, v in rej.as_dict().items() if v},
             "messages_lost": r["gaps"], "receiver": r,
             "one_way_age_ms": {"p50": None if q(0.5) is None else 1e3 * q(0.5),
                                "p99": None if q(0.99) is None else 1e3 * q(0.99)},
             "safe_state_entries": self.safe_entries,
-            "safe_ticks_by_reason": dict(self.safe_ticks_by_reason),
+            "safe_ticks_by_reason": self.safe_ticks_by_reason,
             "overload": {"entries": len(self.overload_entries), "ticks": self.overload_ticks,
                          "first": self.overload_entries[:20],
                          "window_ms": self.p.overload_window_ms, "enter_fraction": self.p.overload_enter_fraction,
@@ -389,12 +467,5 @@ class Node:
             "reengagements_skip_ahead": self.skip_aheads,
             "estop": self.estop_ctl.summary() if self.estop_ctl is not None else self.estop_latch.summary(),
             "reference_limited_ticks": getattr(self.side, "reference_limited_ticks", None),
-            "inline_link": self.link.counters() if self.link is not None else None,
+            "inline_link": self._lstate.counters() if self._lstate is not None else None,
         }
-
-
-def _clamp(v: float, bound: float) -> float:
-    """A signal the wire format accepts: finite and within +-bound (a non-finite value is sent as 0)."""
-    if v != v or v in (math.inf, -math.inf):
-        return 0.0
-    return bound if v > bound else (-bound if v < -bound else v)

@@ -135,6 +135,18 @@ class Receiver:
         self.latest: Any = None
         self.peer: str | None = p.sender or None
 
+    @classmethod
+    def over(cls, params: ReceiverParams, state: np.ndarray, seen: np.ndarray, retired: np.ndarray) -> "Receiver":
+        """A receiver whose state lives in the given int64 arrays (views into a caller's state, e.g. the
+        node's, which offers messages to :func:`link.kernels.rx_offer` itself and holds no message objects:
+        :attr:`latest` stays None there)."""
+        rx = cls(params)
+        state[:] = rx.state
+        seen[:] = rx.seen
+        retired[:] = rx.retired
+        rx.state, rx.seen, rx.retired = state, seen, retired
+        return rx
+
     def _to_object(self) -> None:
         """From now until :meth:`reset`: state in object arrays, the kernel run uncompiled (exact big ints)."""
         self.state = np.array([int(v) for v in self.state], dtype=object)
