@@ -37,6 +37,14 @@ plant, sensors and 1e-4 s period; see their docstrings for the loop-gain arithme
 stiffness ``K_e`` it was tuned for: ``K_hat = 10 K_e``, ``D_f = 1000 1/s``, margin cap ``k_b = 0.1 / K_e``
 (``"loaded"``: inactive while the slave is unloaded). These follow the wall: a scenario with another wall
 stiffness should rescale them with :func:`pea_hybrid`.
+
+Compiled (issue 10): the whole step, both devices and every architecture, is :func:`slave_step_kernel` (a
+missed tick :func:`slave_hold_kernel`), a ``common.jit.kernel`` of ``side.P`` / ``side.S`` (layouts ``SP_*`` /
+``SS_*``; component block offsets in ``P``) that branches on the integer codes packed in ``P``; it is callable
+from other compiled code. The wall's position (a time function) is packed into ``P`` and evaluated in the
+kernel. The PEA's sensor noise is numpy's block stream kept in ``S``: :meth:`SlaveSide.step` refills a
+sensor's block (in Python, every 4096 ticks) before the kernel needs it (:meth:`SlaveSide.refill_noise`; a
+compiled driver does the same, or draws with numba's Generator, which gives numpy's stream bit for bit).
 """
 
 from __future__ import annotations
@@ -46,30 +54,27 @@ import math
 
 import numpy as np
 
-from common.bilateral import PeerSample, SlaveHybridLaw, SlavePositionLaw, TaskLaw
-from common.drive import Drive
-from common.environment import evaluate
-from common.observers import ForceObserver, ObserverState, SpeedObserver, SpeedObserverState
-from common.plants import PEAPlant, PlantState, dc_motor, pea_mechanics
-from common.sensors import Encoder, NoisySensor
+from common.bilateral import (PeerSample, SideArrays, SlaveHybridLaw, SlavePositionLaw, TaskLaw, slave_hybrid_step,
+                              slave_position_step, task_step)
+from common.drive import DR_P_SIZE, DR_S_SIZE, DR_U_CMD, Drive, drive_brake, drive_resume, drive_stale
+from common.environment import evaluate, pack_trajectory, trajectory_eval
+from common.jit import kernel
+from common.observers import (FO_P_SIZE, FO_S_SIZE, SO_P_SIZE, SO_S_SIZE, ForceObserver, ObserverState,
+                              SpeedObserver, SpeedObserverState, force_observer_step, speed_observer_step)
+from common.plants import (P_SIZE, PP_INNER, PP_SIZE, S_SIZE, S_V, S_X, PEAPlant, PlantState, dc_motor,
+                           pea_mechanics, pea_step, plant_contact_force, plant_step)
+from common.sensors import NS_P_SIZE, NS_S_SIZE, Encoder, NoisySensor, encoder_count_read, noisy_read
 # the parameters live in common/sides.py (shared with the master's process); re-exported here
 from common.sides import (PEA_MRC, PEA_PC, PEA_WALL_STIFFNESS, PLANT_KINDS, SlaveParams,  # noqa: F401
                           pea_hybrid, pea_slave)
-from common.smc import SMMRC
+from common.smc import HC_MODE, MF_P_SIZE, MF_S_SIZE, SMMRC, smmrc_step
+
+ARCH_CODES = {"a": 0, "b": 1, "c": 2}
 
 
-def limit_reference(target: float, prev: float, step_prev: float, lo: float, hi: float, max_step: float,
-                    max_dstep: float) -> tuple[float, float]:
-    """The position reference the slave tracks this tick (slave units), from the one asked for, and its step.
-
-    ``target`` is clamped into ``[lo, hi]``. Then the reference moves from last tick's ``prev`` (which moved by
-    ``step_prev``) by a step of at most ``max_step`` (velocity limit x dt), changing by at most ``max_dstep``
-    per tick (acceleration limit x dt^2), and braking in time to stop at the target instead of overshooting
-    it: a trapezoidal velocity profile. A reference that jumps or reverses faster than the slave may move is
-    thus followed at the velocity limit with bounded acceleration (a rate limit alone made the slave's
-    position loop overshoot to 2-3x the limit on each reversal). Returns ``(target, target - prev)`` with the
-    same ``target`` float when no limit binds. Pure; ``target`` is finite (decoded messages are).
-    """
+@kernel
+def limit_reference_k(target, prev, step_prev, lo, hi, max_step, max_dstep):
+    """:func:`limit_reference`, compiled."""
     r = lo if target < lo else (hi if target > hi else target)
     d = r - prev
     if max_step == math.inf or (-max_step <= d <= max_step and abs(d - step_prev) <= max_dstep):
@@ -90,8 +95,182 @@ def limit_reference(target: float, prev: float, step_prev: float, lo: float, hi:
     return new, step
 
 
+def limit_reference(target: float, prev: float, step_prev: float, lo: float, hi: float, max_step: float,
+                    max_dstep: float) -> tuple[float, float]:
+    """The position reference the slave tracks this tick (slave units), from the one asked for, and its step.
+
+    ``target`` is clamped into ``[lo, hi]``. Then the reference moves from last tick's ``prev`` (which moved by
+    ``step_prev``) by a step of at most ``max_step`` (velocity limit x dt), changing by at most ``max_dstep``
+    per tick (acceleration limit x dt^2), and braking in time to stop at the target instead of overshooting
+    it: a trapezoidal velocity profile. A reference that jumps or reverses faster than the slave may move is
+    thus followed at the velocity limit with bounded acceleration (a rate limit alone made the slave's
+    position loop overshoot to 2-3x the limit on each reversal). Returns ``(target, target - prev)`` with the
+    same ``target`` float when no limit binds. Pure; ``target`` is finite (decoded messages are).
+    """
+    r, d = limit_reference_k(float(target), float(prev), float(step_prev), float(lo), float(hi), float(max_step),
+                             float(max_dstep))
+    return (target if r == target else float(r)), float(d)
+
+
 def _mix_seed(run_seed: int, sensor_seed: int) -> int:
     return int(np.random.SeedSequence([int(run_seed), int(sensor_seed)]).generate_state(1)[0])
+
+
+#: P header: codes and constants, then the offsets of the component blocks in P (SP_O_*) and of their states
+#: in S (SP_OS_*)
+(SP_ARCH, SP_PEA, SP_DT, SP_ALPHA, SP_VCAP, SP_HAS_SPEED, SP_HAS_MRC, SP_REF_LIMITED, SP_REF_LO, SP_REF_HI,
+ SP_REF_STEP, SP_REF_DSTEP, SP_ENC_RES, SP_ENC_PHASE,
+ SP_O_PLANT, SP_O_OBS, SP_O_SPEED, SP_O_DRIVE, SP_O_WALL, SP_O_WALL_N, SP_O_SG, SP_O_LC, SP_O_MRC, SP_O_LAW,
+ SP_OS_PLANT, SP_OS_OBS, SP_OS_SPEED, SP_OS_DRIVE, SP_OS_SG, SP_OS_LC, SP_OS_MRC, SP_OS_LAW,
+ SP_OS_LAW_N) = range(33)
+SP_HDR = 34
+#: S header: the input applied last tick (u; PEA: u_in its law's part, u_mr the SMMRC's), the last f_hat and
+#: x_meas, the sequence number, the restart request of :meth:`SlaveSide.restart_law` (flag, input), the speed
+#: observer's last velocity (and whether it is trusted), the limited reference's state and its counter
+(SS_U, SS_U_IN, SS_U_MR, SS_F_HAT, SS_X_MEAS, SS_SEQ, SS_RESTART, SS_RESTART_U, SS_V_HAT, SS_HAS_V_HAT,
+ SS_REF_PREV, SS_HAS_REF_PREV, SS_REF_STEP_PREV, SS_REF_LIMITED_TICKS) = range(14)
+SS_HDR = 16
+
+
+@kernel
+def _limited_peer_position(P, S, xm, x_meas):
+    """The master position handed to the law: ``xm`` itself, or the limited reference / alpha."""
+    alpha = P[SP_ALPHA]
+    if P[SP_REF_LIMITED] == 0.0 or alpha == 0.0:
+        return xm
+    r = alpha * xm
+    prev = S[SS_REF_PREV] if S[SS_HAS_REF_PREV] != 0.0 else x_meas
+    r_lim, S[SS_REF_STEP_PREV] = limit_reference_k(r, prev, S[SS_REF_STEP_PREV], P[SP_REF_LO], P[SP_REF_HI],
+                                                   P[SP_REF_STEP], P[SP_REF_DSTEP])
+    S[SS_REF_PREV], S[SS_HAS_REF_PREV] = r_lim, 1.0
+    if r_lim == r:
+        return xm
+    S[SS_REF_LIMITED_TICKS] += 1.0
+    return r_lim / alpha
+
+
+@kernel
+def _sense_re40(P, S):
+    """RE-40: encoder, force observer (3.34)-(3.35), and the speed observer if the device's velocity is capped."""
+    ps = int(P[SP_OS_PLANT])
+    x_meas = encoder_count_read(P[SP_ENC_RES], P[SP_ENC_PHASE], S[ps + S_X])
+    o, so = int(P[SP_O_OBS]), int(P[SP_OS_OBS])
+    f_hat = force_observer_step(P[o:o + FO_P_SIZE], S[so:so + FO_S_SIZE], x_meas, S[SS_U])
+    if P[SP_HAS_SPEED] != 0.0:
+        o, so = int(P[SP_O_SPEED]), int(P[SP_OS_SPEED])
+        v, ok = speed_observer_step(P[o:o + SO_P_SIZE], S[so:so + SO_S_SIZE], x_meas, S[SS_U], f_hat)
+        S[SS_V_HAT], S[SS_HAS_V_HAT] = v, (1.0 if ok else 0.0)
+    return x_meas, f_hat
+
+
+@kernel
+def _apply(P, S, u, xw, vw):
+    """Write: the input to the plant (the PEA's amplifier clamps it, then its hysteresis); returns the applied."""
+    op, ps = int(P[SP_O_PLANT]), int(P[SP_OS_PLANT])
+    if P[SP_PEA] != 0.0:
+        return pea_step(P[op:op + PP_SIZE], S[ps:ps + S_SIZE], u, 0.0, 0.0, 0.0, xw, vw, 0.0, 0.0)
+    return plant_step(P[op:op + P_SIZE], S[ps:ps + S_SIZE], u, 0.0, 0.0, 0.0, xw, vw, 0.0, 0.0)
+
+
+@kernel
+def slave_step_kernel(P, S, tick, peer_position, peer_force, peer_age_ticks, has_peer):
+    """One slave tick (read -> update -> write, no I/O); returns ``(x_meas, f_hat, mode)`` (mode: the SMHC's
+    ``MODE_*`` in architecture b, else 0). ``peer_*``: the newest master sample (``has_peer`` False before the
+    first); ``peer_age_ticks``: this tick minus its send tick."""
+    arch = int(P[SP_ARCH])
+    pea = P[SP_PEA] != 0.0
+    t = tick * P[SP_DT]
+    o, so = int(P[SP_O_WALL]), int(P[SP_OS_DRIVE])
+    wall = P[o:o + int(P[SP_O_WALL_N])]
+    drive_s = S[so:so + DR_S_SIZE]
+    o, so = int(P[SP_O_LAW]), int(P[SP_OS_LAW])
+    law_p, law_s = P[o:], S[so:so + int(P[SP_OS_LAW_N])]
+    xw, vw = 0.0, 0.0
+    if pea:
+        # read: strain gauge and load cell (force on the environment) of the true state
+        xw, vw = trajectory_eval(wall, t)
+        op, ps = int(P[SP_O_PLANT]), int(P[SP_OS_PLANT])
+        plant_s = S[ps:ps + S_SIZE]
+        o, so = int(P[SP_O_SG]), int(P[SP_OS_SG])
+        x_meas = noisy_read(P[o:o + NS_P_SIZE], S[so:so + NS_S_SIZE], plant_s[S_X])
+        f_true = plant_contact_force(P[op + PP_INNER:op + PP_SIZE], plant_s, xw, vw, 0.0, 0.0)
+        o, so = int(P[SP_O_LC]), int(P[SP_OS_LC])
+        f_hat = noisy_read(P[o:o + NS_P_SIZE], S[so:so + NS_S_SIZE], f_true)
+        # update: the SMMRC (3.51) from the last step's u_in, then the law with u_in as its applied input
+        u_prev = S[SS_U_IN]
+        has_u_prev = True
+        n = drive_resume(drive_s, tick)     # the PEA's laws always resume from the applied u_in
+        S[SS_RESTART] = 0.0
+        if P[SP_HAS_MRC] != 0.0:
+            o, so = int(P[SP_O_MRC]), int(P[SP_OS_MRC])
+            S[SS_U_MR] = smmrc_step(P[o:o + MF_P_SIZE], S[so:so + MF_S_SIZE], u_prev, x_meas, f_hat)
+        v_cap, r_dot, has_v, v_hat = math.inf, 0.0, False, 0.0
+    else:
+        x_meas, f_hat = _sense_re40(P, S)
+        has_v, v_hat = S[SS_HAS_V_HAT] != 0.0, S[SS_V_HAT]
+        n = 0   # set below, after the reference (as the law's inputs are formed in this order)
+        v_cap = P[SP_VCAP]
+    xm = _limited_peer_position(P, S, peer_position if has_peer else 0.0, x_meas)
+    if not pea:
+        # the reference's rate and the observed speed feed the velocity cap; with no limit (v_cap infinite)
+        # the laws ignore them and are the thesis laws bit for bit
+        r_dot = S[SS_REF_STEP_PREV] / P[SP_DT]
+        n = drive_resume(drive_s, tick)
+        has_u_prev = S[SS_RESTART] != 0.0
+        u_prev = S[SS_RESTART_U]
+        S[SS_RESTART] = 0.0
+    mode = 0
+    if arch == 0:
+        u = slave_position_step(law_p, law_s, x_meas, xm, has_u_prev, u_prev, r_dot, has_v, v_hat, n)  # (3.19)
+    elif arch == 1:
+        u = slave_hybrid_step(law_p, law_s, x_meas, f_hat, xm, has_u_prev, u_prev, r_dot, has_v, v_hat, n)
+        mode = int(law_s[HC_MODE])
+    else:
+        fm = peer_force if has_peer else 0.0
+        age = peer_age_ticks if has_peer else 0
+        n_peers = int(law_p[0])
+        xin = law_s[law_s.size - 2 * n_peers:law_s.size - n_peers]
+        fin = law_s[law_s.size - n_peers:]
+        xin[0], xin[1] = xm, x_meas
+        fin[0], fin[1] = fm, f_hat
+        u = task_step(law_p, law_s, xin, fin, has_u_prev, u_prev, float(age), v_cap, r_dot, has_v, v_hat, n)
+    # write
+    if pea:
+        u_cmd = u + S[SS_U_MR]
+        drive_s[DR_U_CMD] = u_cmd
+        S[SS_U] = _apply(P, S, u_cmd, xw, vw)
+        S[SS_U_IN] = S[SS_U] - S[SS_U_MR]     # what u_in effectively was after the amplifier's clamp
+    else:
+        xw, vw = trajectory_eval(wall, t)
+        drive_s[DR_U_CMD] = u
+        S[SS_U] = _apply(P, S, u, xw, vw)
+        S[SS_U_IN] = S[SS_U]
+    S[SS_F_HAT], S[SS_X_MEAS] = f_hat, x_meas
+    S[SS_SEQ] += 1.0
+    return x_meas, f_hat, mode
+
+
+@kernel
+def slave_hold_kernel(P, S, tick, brake):
+    """A missed tick (:meth:`SlaveSide.hold_step`): the RE-40's sensors keep sampling, the drive holds, brakes
+    or coasts, the plant moves on."""
+    pea = P[SP_PEA] != 0.0
+    if not pea:
+        x_meas, f_hat = _sense_re40(P, S)
+        S[SS_X_MEAS], S[SS_F_HAT] = x_meas, f_hat
+    o, so = int(P[SP_O_DRIVE]), int(P[SP_OS_DRIVE])
+    drive_p, drive_s = P[o:o + DR_P_SIZE], S[so:so + DR_S_SIZE]
+    v = S[int(P[SP_OS_PLANT]) + S_V]
+    u = drive_brake(drive_p, drive_s, v) if brake else drive_stale(drive_p, drive_s, v)
+    o = int(P[SP_O_WALL])
+    xw, vw = trajectory_eval(P[o:o + int(P[SP_O_WALL_N])], tick * P[SP_DT])
+    S[SS_U] = _apply(P, S, u, xw, vw)
+    if pea:
+        S[SS_U_IN] = S[SS_U] - S[SS_U_MR]
+
+
+def _view(i, conv=float):
+    return property(lambda self: conv(self.S[i]), lambda self, val: self.S.__setitem__(i, val))
 
 
 class SlaveSide:
@@ -104,27 +283,9 @@ class SlaveSide:
         self.dt = dt_s
         self.pea = p.plant_kind == "pea"
         walls = (p.wall.spec(),) if p.wall.enabled else ()
-        self.state = PlantState()
-        self.u = 0.0
-        self.u_in = 0.0       # the law's part of the applied input (PEA: u - u_mr)
-        self.u_mr = 0.0
         mass, gain, lo, hi = p.law_plant()
-        if self.pea:
-            self.plant = PEAPlant(p.pea, dt_s, walls=walls)
-            self.sg = NoisySensor(dataclasses.replace(p.strain_gauge, seed=_mix_seed(seed, p.strain_gauge.seed)))
-            self.lc = NoisySensor(dataclasses.replace(p.load_cell, seed=_mix_seed(seed, p.load_cell.seed)))
-            nominal = pea_mechanics(dataclasses.replace(p.pea, hysteresis=False))   # the desired model (A.2.11)
-            self.mrc = SMMRC(p.pea_smmrc, nominal, dt_s) if p.pea_use_smmrc else None
-            self.mrc_state = self.mrc.new_state(0.0) if self.mrc is not None else None
-            pos_law, hyb_law = p.pea_position_law, p.pea_hybrid
-        else:
-            mp = p.plant
-            self.plant = dc_motor(mp, dt_s, walls=walls)
-            self.encoder = Encoder(p.encoder)
-            self.observer = ForceObserver(p.observer, mp.inertia_kgm2, mp.viscous_nms_per_rad,
-                                          mp.torque_constant_nm_per_a, dt_s)
-            self.obs_state = ObserverState()
-            pos_law, hyb_law = p.position_law, p.hybrid
+        if arch not in ARCH_CODES:
+            raise ValueError(f"unknown architecture {arch!r}")
         # the velocity limit on the device itself (RE-40): the SMPC's (a, b) or the task law's (c) velocity-capped
         # manifold, acting on the observed velocity (or, without the observer, on the error's rate). Not on the PEA: its SMPC is
         # an integral law on a stiffness-dominated plant (THESIS-NOTES), whose sigma is no velocity error (to
@@ -133,53 +294,102 @@ class SlaveSide:
         v_lim = (p.reference_limits()[2] if p.velocity_limit_device and arch in ("a", "b", "c") and not self.pea
                  else math.inf)
         self.v_cap = v_lim
-        self.speed_obs = None
-        if v_lim != math.inf and not self.pea and p.speed_observer_rad_s > 0.0:
-            self.speed_obs = SpeedObserver(p.plant, p.encoder, p.speed_observer_rad_s, dt_s)
-            self.speed_state = SpeedObserverState()
-        self.v_hat: float | None = None
+        pos_law, hyb_law = (p.pea_position_law, p.pea_hybrid) if self.pea else (p.position_law, p.hybrid)
         if arch == "a":
             self.law = SlavePositionLaw(pos_law, mass, gain, dt_s, lo, hi, alpha, v_lim)
         elif arch == "b":
             self.law = SlaveHybridLaw(hyb_law, mass, gain, dt_s, lo, hi, p.force_limit, alpha, v_lim)
-        elif arch == "c":
+        else:
             if task is None:
                 raise ValueError("architecture c needs the task law")
             self.law = task
+        use_speed = v_lim != math.inf and not self.pea and p.speed_observer_rad_s > 0.0
+        use_mrc = self.pea and p.pea_use_smmrc
+        law_size = self.law.new_state().s.size
+        sizes = {"plant": S_SIZE, "law": law_size, "drive": DR_S_SIZE}
+        if self.pea:
+            sizes.update(sg=NS_S_SIZE, lc=NS_S_SIZE, mrc=MF_S_SIZE if use_mrc else 0)
         else:
-            raise ValueError(f"unknown architecture {arch!r}")
-        self.law_state = self.law.new_state()
-        self.f_hat = 0.0
-        self.x_meas = 0.0
+            sizes.update(obs=FO_S_SIZE, speed=SO_S_SIZE if use_speed else 0)
+        arr = SideArrays(SP_HDR, sizes, SS_HDR)
+        self.S = arr.S
+        self.state = PlantState(s=arr.state("plant"))
+        self.mrc = self.mrc_state = None
+        self.speed_obs = self.speed_state = None
+        header = {SP_ARCH: ARCH_CODES[arch], SP_PEA: float(self.pea), SP_DT: dt_s, SP_ALPHA: alpha, SP_VCAP: v_lim,
+                  SP_HAS_SPEED: float(use_speed), SP_HAS_MRC: float(use_mrc)}
+        if self.pea:
+            self.plant = PEAPlant(p.pea, dt_s, walls=walls)
+            self.sg = NoisySensor(dataclasses.replace(p.strain_gauge, seed=_mix_seed(seed, p.strain_gauge.seed)),
+                                  S=arr.state("sg"))
+            self.lc = NoisySensor(dataclasses.replace(p.load_cell, seed=_mix_seed(seed, p.load_cell.seed)),
+                                  S=arr.state("lc"))
+            header.update({SP_O_SG: arr.param(self.sg.P), SP_O_LC: arr.param(self.lc.P),
+                           SP_OS_SG: arr.s_offset("sg"), SP_OS_LC: arr.s_offset("lc")})
+            if use_mrc:
+                nominal = pea_mechanics(dataclasses.replace(p.pea, hysteresis=False))   # the desired model (A.2.11)
+                self.mrc = SMMRC(p.pea_smmrc, nominal, dt_s)
+                self.mrc_state = self.mrc.new_state(0.0, s=arr.state("mrc"))
+                header.update({SP_O_MRC: arr.param(self.mrc.P), SP_OS_MRC: arr.s_offset("mrc")})
+        else:
+            mp = p.plant
+            self.plant = dc_motor(mp, dt_s, walls=walls)
+            self.encoder = Encoder(p.encoder)
+            self.observer = ForceObserver(p.observer, mp.inertia_kgm2, mp.viscous_nms_per_rad,
+                                          mp.torque_constant_nm_per_a, dt_s)
+            self.obs_state = ObserverState(s=arr.state("obs"))
+            header.update({SP_ENC_RES: self.encoder.res, SP_ENC_PHASE: self.encoder.phase,
+                           SP_O_OBS: arr.param(self.observer.P), SP_OS_OBS: arr.s_offset("obs")})
+            if use_speed:
+                self.speed_obs = SpeedObserver(p.plant, p.encoder, p.speed_observer_rad_s, dt_s)
+                self.speed_state = SpeedObserverState(s=arr.state("speed"))
+                header.update({SP_O_SPEED: arr.param(self.speed_obs.P), SP_OS_SPEED: arr.s_offset("speed")})
+        self._law_s = arr.state("law")
+        self.law_state = self.law.new_state(s=self._law_s)
         self.alpha = alpha
         self.force_limit = p.force_limit
-        self.seq = 0
         lo, hi, v_max = p.reference_limits()
         self.ref_lo, self.ref_hi, self.ref_step = lo, hi, v_max * dt_s
         # the acceleration limit: the velocity limit reached from rest in velocity_limit_ramp_s
         self.ref_dstep = v_max / p.velocity_limit_ramp_s * dt_s * dt_s if v_max != math.inf else math.inf
-        self.ref_step_prev = 0.0
         self.ref_limited = (lo, hi, v_max) != (float("-inf"), float("inf"), float("inf"))
-        self.ref_prev: float | None = None   # the reference tracked last tick (slave units)
-        self.reference_limited_ticks = 0     # ticks on which a workspace or velocity limit changed it
         # the drive (common/drive.py): its command watchdog, and the law's elapsed ticks between steps
         self.drive = Drive(p.drive, dt_s, None if self.pea else p.plant.torque_constant_nm_per_a,
-                           p.plant.current_limit_a if not self.pea else max(map(abs, p.law_plant()[2:])))
-        self._restart_from: float | None = None   # set by restart_law: the next step starts afresh from it
+                           p.plant.current_limit_a if not self.pea else max(map(abs, p.law_plant()[2:])),
+                           S=arr.state("drive"))
+        wall = pack_trajectory(p.wall.position)
+        header.update({SP_REF_LIMITED: float(self.ref_limited), SP_REF_LO: lo, SP_REF_HI: hi,
+                       SP_REF_STEP: self.ref_step, SP_REF_DSTEP: self.ref_dstep,
+                       SP_O_PLANT: arr.param(self.plant.P), SP_O_DRIVE: arr.param(self.drive.P),
+                       SP_O_WALL: arr.param(wall), SP_O_WALL_N: wall.size,
+                       SP_OS_PLANT: arr.s_offset("plant"), SP_OS_DRIVE: arr.s_offset("drive"),
+                       SP_OS_LAW: arr.s_offset("law"), SP_OS_LAW_N: law_size})
+        header[SP_O_LAW] = arr.param(self.law.P)      # last: the law's block runs to the end of P
+        self.P = arr.build_p(header)
 
-    def _limited_peer_position(self, xm: float, x_meas: float) -> float:
-        """The master position handed to the law: ``xm`` itself, or the limited reference / alpha."""
-        if not self.ref_limited or self.alpha == 0.0:
-            return xm
-        r = self.alpha * xm
-        prev = self.ref_prev if self.ref_prev is not None else x_meas
-        r_lim, self.ref_step_prev = limit_reference(r, prev, self.ref_step_prev, self.ref_lo, self.ref_hi,
-                                                    self.ref_step, self.ref_dstep)
-        self.ref_prev = r_lim
-        if r_lim == r:
-            return xm
-        self.reference_limited_ticks += 1
-        return r_lim / self.alpha
+    u = _view(SS_U)
+    u_in = _view(SS_U_IN)       # the law's part of the applied input (PEA: u - u_mr)
+    u_mr = _view(SS_U_MR)
+    f_hat = _view(SS_F_HAT)
+    x_meas = _view(SS_X_MEAS)
+    seq = _view(SS_SEQ, int)
+    ref_step_prev = _view(SS_REF_STEP_PREV)
+    reference_limited_ticks = _view(SS_REF_LIMITED_TICKS, int)   # ticks on which a workspace or velocity limit changed it
+
+    @property
+    def v_hat(self) -> float | None:
+        """The speed observer's last velocity, None while not trusted (or without the observer)."""
+        return float(self.S[SS_V_HAT]) if self.S[SS_HAS_V_HAT] != 0.0 else None
+
+    @property
+    def ref_prev(self) -> float | None:
+        """The reference tracked last tick (slave units), None before the first."""
+        return float(self.S[SS_REF_PREV]) if self.S[SS_HAS_REF_PREV] != 0.0 else None
+
+    @ref_prev.setter
+    def ref_prev(self, r: float | None) -> None:
+        self.S[SS_HAS_REF_PREV] = 0.0 if r is None else 1.0
+        self.S[SS_REF_PREV] = 0.0 if r is None else r
 
     def true_force(self, t: float) -> float:
         """True force on the environment (what the metrics use)."""
@@ -190,16 +400,7 @@ class SlaveSide:
         the drive's command watchdog fires, then braking or coasting (common/drive.py); the RE-40's encoder
         and observer keep sampling so the observer's differences stay one tick wide. ``brake``: a tick on
         which the side runs no law (its node's overload safe state): the drive brakes at once."""
-        if not self.pea:
-            self.x_meas = self.encoder.read(self.state.x)
-            self.f_hat = self.observer.step(self.obs_state, self.x_meas, self.u)
-            if self.speed_obs is not None:
-                self.v_hat = self.speed_obs.step(self.speed_state, self.x_meas, self.u, self.f_hat)
-        u = self.drive.brake(self.state.v) if brake else self.drive.stale(self.state.v)
-        xw, vw = self.wall_at(tick * self.dt)
-        self.u = self.plant.step(self.state, u, 0.0, 0.0, 0.0, xw, vw)
-        if self.pea:
-            self.u_in = self.u - self.u_mr
+        slave_hold_kernel(self.P, self.S, int(tick), bool(brake))
 
     def wall_at(self, t: float) -> tuple[float, float]:
         return evaluate(self.p.wall.position, t)
@@ -212,78 +413,25 @@ class SlaveSide:
     def restart_law(self) -> None:
         """After the overload safe state: the law's next step starts from a fresh state and the input the
         drive applied (bumpless: no stale accumulated command, no old sliding variable)."""
-        self.law_state = self.law.new_state()
-        self._restart_from = self.u
+        self.law_state = self.law.new_state(s=self._law_s)
+        self.S[SS_RESTART], self.S[SS_RESTART_U] = 1.0, self.S[SS_U]
         self.drive.restarts += 1
         self.drive.last_step_tick = None     # a fresh law: its first step spans one tick, not the safe state
         # the limited reference restarts where the slave is, at rest (not where it was when the law stopped)
         self.ref_prev, self.ref_step_prev = None, 0.0
 
+    def refill_noise(self) -> None:
+        """PEA: draw the sensors' next noise blocks when used up (before a step; every 4096 ticks)."""
+        if self.pea:
+            self.sg.refill()
+            self.lc.refill()
+
     def step(self, tick: int, peer: PeerSample | None) -> PeerSample:
         if self.pea:
-            return self._step_pea(tick, peer)
-        t = tick * self.dt
-        x_meas = self.encoder.read(self.state.x)
-        f_hat = self.observer.step(self.obs_state, x_meas, self.u)
-        if self.speed_obs is not None:
-            self.v_hat = self.speed_obs.step(self.speed_state, x_meas, self.u, f_hat)
-        xm = self._limited_peer_position(peer.position if peer is not None else 0.0, x_meas)
-        # the reference's rate and the observed speed feed the velocity cap; with no limit (v_cap infinite) the
-        # laws ignore them and are the thesis laws bit for bit
-        r_dot = self.ref_step_prev / self.dt
-        n = self.drive.resume(tick)
-        u_prev = self._restart_from
-        self._restart_from = None
-        if self.arch == "a":
-            u = self.law.step(self.law_state, x_meas, xm, u_prev, r_dot, self.v_hat, n)
-            mode = 0
-        elif self.arch == "b":
-            u = self.law.step(self.law_state, x_meas, f_hat, xm, u_prev, r_dot, self.v_hat, n)
-            mode = self.law_state.mode
+            self.refill_noise()
+        if peer is None:
+            x_meas, f_hat, mode = slave_step_kernel(self.P, self.S, int(tick), 0.0, 0.0, 0, False)
         else:
-            fm = peer.force if peer is not None else 0.0
-            age = tick - peer.sent_tick if peer is not None else 0
-            u = self.law.step(self.law_state, [xm, x_meas], [fm, f_hat], u_prev, age, self.v_cap, r_dot,
-                              self.v_hat, n)
-            mode = 0
-        xw, vw = self.wall_at(t)
-        self.drive.command(u)
-        self.u = self.plant.step(self.state, u, 0.0, 0.0, 0.0, xw, vw)
-        self.u_in = self.u
-        self.f_hat = f_hat
-        self.x_meas = x_meas
-        self.seq += 1
-        return PeerSample(self.seq, tick, x_meas, 0.0, f_hat, mode)
-
-    def _step_pea(self, tick: int, peer: PeerSample | None) -> PeerSample:
-        t = tick * self.dt
-        xw, vw = self.wall_at(t)
-        # read: strain gauge and load cell of the true state
-        x_meas = self.sg.read(self.state.x)
-        f_meas = self.lc.read(self.plant.contact_force(self.state, xw, vw))
-        # update: the SMMRC from the last step's u_in, then the law with u_in as its applied input
-        u_in_prev = self.u_in
-        n = self.drive.resume(tick)    # the PEA's laws always resume from the applied u_in
-        self._restart_from = None
-        if self.mrc is not None:
-            self.u_mr = self.mrc.step(self.mrc_state, u_in_prev, x_meas, f_meas)
-        xm = self._limited_peer_position(peer.position if peer is not None else 0.0, x_meas)
-        if self.arch == "a":
-            u_in = self.law.step(self.law_state, x_meas, xm, u_in_prev, n=n)
-            mode = 0
-        elif self.arch == "b":
-            u_in = self.law.step(self.law_state, x_meas, f_meas, xm, u_in_prev, n=n)
-            mode = self.law_state.mode
-        else:
-            fm = peer.force if peer is not None else 0.0
-            age = tick - peer.sent_tick if peer is not None else 0
-            u_in = self.law.step(self.law_state, [xm, x_meas], [fm, f_meas], u_in_prev, age, n=n)
-            mode = 0
-        # write: the voltage (clamped by the amplifier); u_in is what it effectively was after the clamp
-        self.drive.command(u_in + self.u_mr)
-        self.u = self.plant.step(self.state, u_in + self.u_mr, 0.0, 0.0, 0.0, xw, vw)
-        self.u_in = self.u - self.u_mr
-        self.f_hat = f_meas
-        self.x_meas = x_meas
-        self.seq += 1
-        return PeerSample(self.seq, tick, x_meas, 0.0, f_meas, mode)
+            x_meas, f_hat, mode = slave_step_kernel(self.P, self.S, int(tick), float(peer.position),
+                                                    float(peer.force), int(tick - peer.sent_tick), True)
+        return PeerSample(int(self.S[SS_SEQ]), tick, float(x_meas), 0.0, float(f_hat), int(mode))
