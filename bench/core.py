@@ -27,6 +27,10 @@ import time
 
 import numpy as np
 
+from common.jit import kernel
+from master.side import master_step_kernel
+from slave.side import slave_refill_noise_kernel, slave_step_kernel
+
 METHOD = ("side steps from Python: perf_counter_ns around each MasterSide.step / SlaveSide.step call, mean "
           "over a 1 s (pea: 0.85 s) golden scenario with the sides fed each other's previous sample, best of "
           "N runs; kernel loops: the side step kernels called from one compiled loop, timed around the loop, "
@@ -80,40 +84,48 @@ def time_python_sides(arch: str, rounds: int = 5) -> dict:
     return {"case": f"side_py_{arch}", "ticks": n, "rounds": rounds, "master_us": best_m, "slave_us": best_s}
 
 
-def _loop_kernel():
-    from common.jit import kernel
-    from master.side import master_step_kernel
-    from slave.side import slave_step_kernel
+@kernel
+def _loop(PM, SM, PS, SS, n, rng_sg, rng_lc):
+    """Both sides, each fed the other's previous sample (no link), for ``n`` ticks; returns the sum of x_s."""
+    xm = fm = xs = fs = 0.0
+    have = False
+    acc = 0.0
+    for k in range(n):
+        slave_refill_noise_kernel(PS, SS, rng_sg, rng_lc)
+        age = 1 if have else 0
+        xm1, fm1, _ = master_step_kernel(PM, SM, k, xs, fs, age, have)
+        xs1, fs1, _ = slave_step_kernel(PS, SS, k, xm, fm, age, have)
+        xm, fm, xs, fs = xm1, fm1, xs1, fs1
+        have = True
+        acc += xs
+    return acc
 
-    @kernel
-    def _loop(PM, SM, PS, SS, n):
-        """Both sides, each fed the other's previous sample (no link), for ``n`` ticks."""
-        xm = fm = xs = fs = 0.0
-        have = 0
-        acc = 0.0
-        for k in range(n):
-            xm1, fm1 = master_step_kernel(PM, SM, k, xs, fs, 0, have, 1)
-            xs1, fs1, mode = slave_step_kernel(PS, SS, k, xm, fm, 0, have, 1)
-            xm, fm, xs, fs = xm1, fm1, xs1, fs1
-            have = 1
-            acc += xs
-        return acc
 
-    return _loop
+def _rngs(s):
+    if s.pea:
+        return s.sg._rng, s.lc._rng
+    return np.random.default_rng(0), np.random.default_rng(1)
 
 
 def time_kernel_loop(arch: str, rounds: int = 5) -> dict:
-    loop = _loop_kernel()
     sc, m, s = build_sides(arch)
     n = int(round(sc.duration_s / sc.dt_s))
-    loop(m.P, m.S.copy(), s.P, s.S.copy(), 10)    # compile / load
+    _loop(m.P, m.S, s.P, s.S, 10, *_rngs(s))    # compile / load
     best = float("inf")
     for _ in range(rounds):
         sc, m, s = build_sides(arch)
         t0 = time.perf_counter_ns()
-        loop(m.P, m.S, s.P, s.S, n)
+        acc = _loop(m.P, m.S, s.P, s.S, n, *_rngs(s))
         best = min(best, (time.perf_counter_ns() - t0) / n)
-    return {"case": f"kernel_loop_{arch}", "ticks": n, "rounds": rounds, "both_sides_ns_per_tick": best}
+    # the same run stepped from Python: the compiled loop reproduces it (noise refilled in the kernel)
+    sc, m, s = build_sides(arch)
+    pm = ps = None
+    acc_py = 0.0
+    for k in range(n):
+        pm, ps = m.step(k, ps), s.step(k, pm)
+        acc_py += ps.position
+    return {"case": f"kernel_loop_{arch}", "ticks": n, "rounds": rounds, "both_sides_ns_per_tick": best,
+            "same_as_python": bool(acc == acc_py)}
 
 
 def run(selected=None, steps=None, batch=None, do_profile=False) -> list[dict]:
@@ -132,7 +144,8 @@ def format_table(rows: list[dict]) -> str:
         if "master_us" in r:
             fig = f"MasterSide.step {r['master_us']:.2f} us, SlaveSide.step {r['slave_us']:.2f} us (best of {r['rounds']})"
         elif "both_sides_ns_per_tick" in r:
-            fig = f"both side kernels {r['both_sides_ns_per_tick']:.0f} ns per tick (best of {r['rounds']})"
+            fig = (f"both side kernels {r['both_sides_ns_per_tick']:.0f} ns per tick (best of {r['rounds']}); "
+                   f"same as the Python-driven run: {r['same_as_python']}")
         else:
             fig = ", ".join(f"{k} {v:.2f} s" for k, v in r.items() if k.endswith("_s"))
         out.append(f"{r['case']:<18} {r.get('ticks', ''):>6}  {fig}")

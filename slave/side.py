@@ -63,7 +63,9 @@ from common.observers import (FO_P_SIZE, FO_S_SIZE, SO_P_SIZE, SO_S_SIZE, ForceO
                               SpeedObserver, SpeedObserverState, force_observer_step, speed_observer_step)
 from common.plants import (P_SIZE, PP_INNER, PP_SIZE, S_SIZE, S_V, S_X, PEAPlant, PlantState, dc_motor,
                            pea_mechanics, pea_step, plant_contact_force, plant_step)
-from common.sensors import NS_P_SIZE, NS_S_SIZE, Encoder, NoisySensor, encoder_count_read, noisy_read
+from common.sensors import (NS_BUF, NS_I, NS_P_SIZE, NS_S_SIZE, NS_STD, Encoder, NoisySensor, encoder_count_read,
+                            noisy_read)
+from common.sensors import _BLOCK as NOISE_BLOCK
 # the parameters live in common/sides.py (shared with the master's process); re-exported here
 from common.sides import (PEA_MRC, PEA_PC, PEA_WALL_STIFFNESS, PLANT_KINDS, SlaveParams,  # noqa: F401
                           pea_hybrid, pea_slave)
@@ -267,6 +269,25 @@ def slave_hold_kernel(P, S, tick, brake):
     S[SS_U] = _apply(P, S, u, xw, vw)
     if pea:
         S[SS_U_IN] = S[SS_U] - S[SS_U_MR]
+
+
+@kernel
+def slave_refill_noise_kernel(P, S, rng_strain_gauge, rng_load_cell):
+    """PEA: draw a sensor's next block of standard normals when its block is used up, from the sensor's own
+    ``numpy.random.Generator`` (``side.sg._rng``, ``side.lc._rng``) passed in: what :meth:`SlaveSide.refill_noise`
+    does in Python, for a compiled driver (numba's ``Generator.standard_normal`` gives numpy's stream bit for
+    bit). Call it before :func:`slave_step_kernel`; a no-op for the RE-40."""
+    if P[SP_PEA] == 0.0:
+        return
+    for which in range(2):
+        o = int(P[SP_O_SG]) if which == 0 else int(P[SP_O_LC])
+        so = int(P[SP_OS_SG]) if which == 0 else int(P[SP_OS_LC])
+        if P[o + NS_STD] > 0.0 and S[so + NS_I] >= NOISE_BLOCK:
+            if which == 0:
+                S[so + NS_BUF:so + NS_BUF + NOISE_BLOCK] = rng_strain_gauge.standard_normal(NOISE_BLOCK)
+            else:
+                S[so + NS_BUF:so + NS_BUF + NOISE_BLOCK] = rng_load_cell.standard_normal(NOISE_BLOCK)
+            S[so + NS_I] = 0.0
 
 
 def _view(i, conv=float):
