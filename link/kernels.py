@@ -229,7 +229,7 @@ def _h_pop(ls, hi, hf, out_i, out_f, o):
 
 @kernel
 def lk_ingest(ls, lf, ow, hi, hf, in_i, in_f, n_in, tick, sch):
-    """Apply outage, loss, duplication and jitter to the ``n_in`` messages (payload rows of ``in_i``/``in_f``)
+    """(``ow``: the outage windows' first and end ticks, flat: first0, end0, first1, ...) Apply outage, loss, duplication and jitter to the ``n_in`` messages (payload rows of ``in_i``/``in_f``)
     sent at ``tick`` and queue the survivors (:func:`link.model._ingest`'s rules and random draws, in its
     order). ``sch[m]`` = (order of its first copy or -1 if dropped, copies scheduled). Returns -2 (and changes
     nothing) when the queue could overflow: the caller grows it and calls again; else 0."""
@@ -241,12 +241,12 @@ def lk_ingest(ls, lf, ow, hi, hf, in_i, in_f, n_in, tick, sch):
         up = nw
         while lo < up:                              # bisect_right over the window starts
             mid = (lo + up) >> 1
-            if ow[mid, 0] <= tick:
+            if ow[2 * mid] <= tick:
                 lo = mid + 1
             else:
                 up = mid
         i = lo - 1
-        if i >= 0 and tick < ow[i, 1]:
+        if i >= 0 and tick < ow[2 * i + 1]:
             ls[LK_DOUT] += n_in
             for m in range(n_in):
                 sch[m, 0] = -1
@@ -353,6 +353,10 @@ def lk_step(ls, lf, ow, hi, hf, in_i, in_f, n_in, tick, sch, out_i, out_f):
 # queue arrays ``qi`` / ``qf`` (rows: [0, cap) the link's heap, [cap, 2 cap) what it released this tick,
 # [2 cap, 3 cap) the frames decoded this tick, [3 cap, 4 cap) the link's per-message schedule), grown by the
 # node when a tick could overflow them. A payload row (a decoded frame) is P_* ints and Q_* floats.
+#
+# The per-tick node kernels keep the GIL (``nogil=False``): each runs for well under a microsecond, and
+# releasing the GIL there would let another Python thread of the process (Zenoh's callbacks, telemetry) take
+# it, so that the loop waits up to the interpreter's switch interval (5 ms) to get it back.
 
 (P_REASON, P_EPOCH, P_SEQ, P_SENT, P_MODE, P_FLAGS, P_SLEN, P_SND) = range(8)
 P_LEN = P_SND + 8                       # the sender's <= 64 bytes in 8 words
@@ -367,7 +371,7 @@ P_OK, P_UNDECODED = -1, -2              # P_REASON: valid; not decoded by the co
  N_EST_HAS, N_EST_FLAG, N_EST_EPOCH, N_EST_N, N_PSND_LEN, N_HAS_LATEST, N_LAT,
  ) = range(55)
 (N_O_RX, N_O_SEEN, N_O_RET, N_O_LS, N_O_MISS, N_O_TO, N_O_REJ, N_O_SR, N_O_SRF, N_O_EST, N_O_PSND, N_O_OSND,
- N_O_END) = range(N_LAT + P_LEN, N_LAT + P_LEN + 13)
+ N_O_OW, N_O_END) = range(N_LAT + P_LEN, N_LAT + P_LEN + 14)
 N_HEADER = N_O_END + 1
 EST_MAX = 64                            # estop flag transitions kept per tick (the last one always)
 N_REASONS_SAFE = 5                      # shutdown, emergency stop, overload, no peer yet, peer silent
@@ -383,7 +387,7 @@ EV_FAULT_EDGE, EV_GROW, EV_UNDECODED = -1, -2, -3   # nothing done: adopt the li
                                                     # queue / decode the frame in Python, then call again
 
 
-@kernel
+@kernel(nogil=False)
 def node_timing(ni, nf, k, missed):
     """The overload supervisor (``Node._timing``): count this tick in the miss window and in the safe
     state's time by reason; enter or leave the overload safe state. Returns EV_* bits."""
@@ -491,7 +495,7 @@ def _offer_rows(ni, nf, ri, rf, n, k, now):
             ni[N_EST_N] = e + 1
 
 
-@kernel
+@kernel(nogil=False)
 def node_supervise(ni, nf, k, estop, own_x, alpha):
     """The watchdog, safe state, soft-start blend and re-engagement (``Node._peer_for_side``): what the side's
     law sees of its peer. Returns (EV_* bits, seq, sent tick on this node's clock, position, force, mode);
@@ -575,8 +579,8 @@ def node_supervise(ni, nf, k, estop, own_x, alpha):
     return ev, seq, sent_local, pos, force, mode
 
 
-@kernel
-def node_read(ni, nf, qi, qf, ow, frame, n_in, k, now, estop, poll_due, own_x, alpha):
+@kernel(nogil=False)
+def node_read(ni, nf, qi, qf, frame, n_in, k, now, estop, poll_due, own_x, alpha):
     """One tick's read and supervision (``Node.step`` up to the side's step): the overload supervisor, the
     ``n_in`` frames decoded into the inbox rows (``frame``, if not empty, is the only one, still to be
     decoded here) through the inline link (if any) into the receiver, the skip-ahead check, then, unless the
@@ -602,6 +606,7 @@ def node_read(ni, nf, qi, qf, ow, frame, n_in, k, now, estop, poll_due, own_x, a
         lf = nf[F_O_LF:F_O_LF + LF_LEN]
         oi = qi[cap:2 * cap]
         of = qf[cap:2 * cap]
+        ow = ni[ni[N_O_OW]:ni[N_O_END]]
         n = lk_step(ls, lf, ow, qi[:cap], qf[:cap], ii, iff, n_in, k, qi[3 * cap:4 * cap, :2], oi, of)
         _offer_rows(ni, nf, oi[:, H_PAY:], of, n, k, now)
     else:
@@ -795,7 +800,7 @@ def _clamp(v, bound):
     return bound if v > bound else (-bound if v < -bound else v)
 
 
-@kernel
+@kernel(nogil=False)
 def node_write(ni, nf, buf, k, now, pos, vel, force, mode):
     """This side's message of tick ``k`` (``Node._write``): the next sequence number, the estop and safe-state
     flags, the clamped signals, into ``buf`` as the bytes ``common.messages.encode_*_fields`` makes (unsigned);

@@ -316,7 +316,7 @@ class LinkState:
     the Gilbert-Elliott chain state and the counters, in the arrays the compiled kernels of
     :mod:`link.kernels` work on (``ls``: int64[LK_LEN], counters, caches in ticks and the Mersenne Twister
     state; ``lf``: float64[LF_LEN], the probabilities and jitter scale in force; ``ow``: the outage windows in
-    ticks; ``hi``/``hf``: the in-flight queue, a binary heap of rows (release tick, order, payload), grown when
+    ticks, flat: first0, end0, first1, ...; ``hi``/``hf``: the in-flight queue, a binary heap of rows (release tick, order, payload), grown when
     full). The random numbers are CPython's ``random.Random(seed).random()`` stream, drawn by
     :func:`link.kernels.mt_random` bit for bit, in :func:`_ingest`'s order.
 
@@ -338,7 +338,7 @@ class LinkState:
     def __init__(self, n_int: int = 0, n_float: int = 0, capacity: int = 64, ls=None, lf=None) -> None:
         self.ls = np.zeros(K.LK_LEN, np.int64) if ls is None else ls
         self.lf = np.zeros(K.LF_LEN) if lf is None else lf
-        self.ow = np.zeros((1, 2), np.int64)
+        self.ow = np.zeros(2, np.int64)
         self.hi = np.zeros((capacity, K.H_PAY + n_int), np.int64)
         self.hf = np.zeros((capacity, n_float))
         self.sch = np.zeros((capacity, 2), np.int64)
@@ -447,7 +447,7 @@ def _configure(s: LinkState, p: LinkParams) -> None:
         raise ConfigError(f"link parameters: expected LinkParams, got {type(p).__name__}")
     s.params = p
     spans = p.outage_ticks
-    s.ow = np.array(spans if spans else [(0, 0)], np.int64).reshape(-1, 2)
+    s.ow = np.array([t for span in spans for t in span] or [0, 0], np.int64)
     s.ls[K.LK_NOUT] = len(spans)
     s._edges = p.fault_edges
     s.ls[K.LK_FNEXT] = s._edges[0] if s._edges else _NEVER

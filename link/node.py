@@ -167,7 +167,8 @@ class Node:
         sizes = [(K.N_O_RX, K.RX_LEN), (K.N_O_SEEN, rp.seq_window), (K.N_O_RET, max(1, rp.retired_epochs_kept)),
                  (K.N_O_LS, K.LK_LEN), (K.N_O_MISS, win), (K.N_O_TO, win + 1), (K.N_O_REJ, len(REASONS)),
                  (K.N_O_SR, K.N_REASONS_SAFE), (K.N_O_SRF, K.N_REASONS_SAFE), (K.N_O_EST, 2 * K.EST_MAX),
-                 (K.N_O_PSND, 8), (K.N_O_OSND, max(1, len(own)))]
+                 (K.N_O_PSND, 8), (K.N_O_OSND, max(1, len(own))),
+                 (K.N_O_OW, 2 * len(link_in.outage_ticks) if has_link else 0)]
         off = K.N_HEADER
         offsets = {}
         for slot, n in sizes:
@@ -207,7 +208,10 @@ class Node:
                                       ls=ni[o_ls:o_ls + K.LK_LEN], lf=nf[K.F_O_LF:K.F_O_LF + K.LF_LEN])
         self.link_delay_ticks = link_in.delay_ticks if has_link else 0
         ni[K.N_LDELAY] = self.link_delay_ticks
-        self._ow = self._lstate.ow if has_link else np.zeros((1, 2), np.int64)
+        if has_link:                           # the outage windows, in the node's state (a node's link is fixed)
+            o = offsets[K.N_O_OW]
+            ni[o:off] = self._lstate.ow[:off - o]
+            self._lstate.ow = ni[o:off]
         self._alloc(_Q0)
         self._buf = np.zeros(K.MSG_MAX_FRAME, np.uint8)
         self._mv = memoryview(self._buf)
@@ -308,7 +312,7 @@ class Node:
         now = time.monotonic()
         poll = self.estop_ctl is not None and k % self.estop_poll_ticks == 0
         alpha = getattr(side, "alpha", 1.0)
-        r = K.node_read(self.ni, self.nf, self.qi, self.qf, self._ow, frame, n, k, now, self.estop_latch.active,
+        r = K.node_read(self.ni, self.nf, self.qi, self.qf, frame, n, k, now, self.estop_latch.active,
                         poll, side.x_meas, alpha)
         while r[0] < 0:
             if r[0] == K.EV_FAULT_EDGE:
@@ -320,7 +324,7 @@ class Node:
             else:
                 frame = _NO_FRAME
                 self._decode(frames)
-            r = K.node_read(self.ni, self.nf, self.qi, self.qf, self._ow, frame, n, k, now,
+            r = K.node_read(self.ni, self.nf, self.qi, self.qf, frame, n, k, now,
                             self.estop_latch.active, poll, side.x_meas, alpha)
         ev = r[0]
         if ev & K.EV_NEED_ESTOP:
