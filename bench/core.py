@@ -5,8 +5,8 @@ Cases:
 * ``side_py_<arch>``: ``MasterSide.step`` and ``SlaveSide.step`` called from Python, as a node calls them, on
   the golden ``arch_<arch>`` scenario (experiments.golden.demo_scenario: the demo's wall, limits and the push
   compressed into 1 s) with each side fed the other's previous sample directly (no link). Each call is timed
-  with ``time.perf_counter_ns`` around it; the figure is the mean over the run (10,000 ticks, through contact),
-  best of ``rounds`` runs (fresh sides each), in us per call.
+  with ``time.perf_counter_ns`` around it; the figures are the median and the mean per call over the run
+  (10,000 ticks, through contact), best of ``rounds`` runs (fresh sides each), in us.
 * ``side_py_pea``: the same on the golden ``pea_b`` scenario (RE-40 master, PEA slave, 0.85 s).
 * ``kernel_loop_<arch>`` / ``kernel_loop_pea``: the same two sides' step kernels
   (``master.side.master_step_kernel`` / ``slave.side.slave_step_kernel`` on ``side.P``, ``side.S``) called
@@ -31,7 +31,7 @@ from common.jit import kernel
 from master.side import master_step_kernel
 from slave.side import slave_refill_noise_kernel, slave_step_kernel
 
-METHOD = ("side steps from Python: perf_counter_ns around each MasterSide.step / SlaveSide.step call, mean "
+METHOD = ("side steps from Python: perf_counter_ns around each MasterSide.step / SlaveSide.step call, median and mean "
           "over a 1 s (pea: 0.85 s) golden scenario with the sides fed each other's previous sample, best of "
           "N runs; kernel loops: the side step kernels called from one compiled loop, timed around the loop, "
           "best of N runs")
@@ -61,14 +61,16 @@ def build_sides(arch: str):
 
 
 def time_python_sides(arch: str, rounds: int = 5) -> dict:
-    """Best-of-``rounds`` mean us per MasterSide.step and SlaveSide.step call."""
-    best_m = best_s = float("inf")
+    """MasterSide.step and SlaveSide.step per call, us: the median and the mean over a run, best of ``rounds``
+    runs (the median is what a call costs; the mean adds the rare contact-switch ticks and any preemption)."""
+    res = []
     n = 0
     for _ in range(rounds):
         sc, m, s = build_sides(arch)
         n = int(round(sc.duration_s / sc.dt_s))
         pm = ps = None
-        tm = ts = 0
+        tm = np.zeros(n, dtype=np.int64)
+        ts = np.zeros(n, dtype=np.int64)
         clock = time.perf_counter_ns
         for k in range(n):
             t0 = clock()
@@ -76,12 +78,13 @@ def time_python_sides(arch: str, rounds: int = 5) -> dict:
             t1 = clock()
             out_s = s.step(k, pm)
             t2 = clock()
-            tm += t1 - t0
-            ts += t2 - t1
+            tm[k] = t1 - t0
+            ts[k] = t2 - t1
             pm, ps = out_m, out_s
-        best_m = min(best_m, tm / n / 1e3)
-        best_s = min(best_s, ts / n / 1e3)
-    return {"case": f"side_py_{arch}", "ticks": n, "rounds": rounds, "master_us": best_m, "slave_us": best_s}
+        res.append((np.median(tm), tm.mean(), np.median(ts), ts.mean()))
+    best = np.array(res).min(axis=0) / 1e3
+    return {"case": f"side_py_{arch}", "ticks": n, "rounds": rounds, "master_us": float(best[0]),
+            "master_mean_us": float(best[1]), "slave_us": float(best[2]), "slave_mean_us": float(best[3])}
 
 
 @kernel
@@ -142,7 +145,8 @@ def format_table(rows: list[dict]) -> str:
     out = [f"{'case':<18} {'ticks':>6}  figure"]
     for r in rows:
         if "master_us" in r:
-            fig = f"MasterSide.step {r['master_us']:.2f} us, SlaveSide.step {r['slave_us']:.2f} us (best of {r['rounds']})"
+            fig = (f"MasterSide.step {r['master_us']:.2f} us (mean {r['master_mean_us']:.2f}), SlaveSide.step "
+                   f"{r['slave_us']:.2f} us (mean {r['slave_mean_us']:.2f}); median per call, best of {r['rounds']}")
         elif "both_sides_ns_per_tick" in r:
             fig = (f"both side kernels {r['both_sides_ns_per_tick']:.0f} ns per tick (best of {r['rounds']}); "
                    f"same as the Python-driven run: {r['same_as_python']}")

@@ -154,6 +154,9 @@ class MasterSide:
             MP_O_LAW: arr.param(self.law.P),      # last: the law's block runs to the end of P
             MP_OS_PLANT: arr.s_offset("plant"), MP_OS_OBS: arr.s_offset("obs"), MP_OS_LAW: arr.s_offset("law"),
             MP_OS_LAW_N: law_size, MP_OS_DRIVE: arr.s_offset("drive")})
+        # compile (cold cache) or load the step kernels now, on a copy of the state, never inside a loop
+        master_step_kernel(self.P, self.S.copy(), 0, 0.0, 0.0, 0, False)
+        master_hold_kernel(self.P, self.S.copy(), 0, False)
 
     u = _view(MS_U)            # the current the motor got last tick
     f_hat = _view(MS_F_HAT)

@@ -387,6 +387,9 @@ class SlaveSide:
                        SP_OS_LAW: arr.s_offset("law"), SP_OS_LAW_N: law_size})
         header[SP_O_LAW] = arr.param(self.law.P)      # last: the law's block runs to the end of P
         self.P = arr.build_p(header)
+        # compile (cold cache) or load the step kernels now, on a copy of the state, never inside a loop
+        slave_step_kernel(self.P, self.S.copy(), 0, 0.0, 0.0, 0, False)
+        slave_hold_kernel(self.P, self.S.copy(), 0, False)
 
     u = _view(SS_U)
     u_in = _view(SS_U_IN)       # the law's part of the applied input (PEA: u - u_mr)
