@@ -21,12 +21,17 @@ over the steady force, minus 1),
 A PEA slave (``slave.plant_kind = "pea"``, Sections 5.4.1/5.5.5) has its position in m and force in N (the
 master's stay in rad and N·m; alpha in m/rad, beta in N·m/N); the slave's metrics carry those units.
 
-``stable`` is True when every recorded signal stays finite and below its bound (|x| < 100 rad, |F| < 10 N·m;
-a PEA slave |x_s| < 0.1 mm, |F_s| < 100 N)
-and there is no contact limit cycle: within the hold window (``hold_window_s``, shifted by the master-to-slave
-delay, since that is when the slave sees the operator hold) the slave leaves and re-enters contact at most
-twice, and the contact force's peak-to-peak there stays below 50 % of its mean. A run shorter than the hold
-window is judged on its second half.
+``stable`` is the whole-run verdict of :mod:`experiments.verdict`: False for a non-finite or unbounded signal
+(|x| < 100 rad, |F| < 10 N·m; a PEA slave |x_s| < 0.1 mm, |F_s| < 100 N), for a contact limit cycle in the hold
+window (the thesis's test, kept: within ``hold_window_s``, shifted by the master-to-slave delay since that is
+when the slave sees the operator hold, the slave leaves and re-enters contact at most twice and the contact
+force's peak-to-peak stays below 50 % of its mean; a run shorter than the hold window is judged on its second
+half), for a growing or sustained oscillation of x_m, x_s, f_m or f_s anywhere in the run, and for an actuator
+saturated for long. The verdict's figures are metrics too: the worst oscillation's amplitude, frequency, time
+window, share in contact and signal (``oscillation_*``), saturation (``saturation_*``), each port's energy
+(``energy_*``, a passivity observer; positive = out of the teleoperator into the hand or the wall), drag in the
+approach and the retract (``drag_approach``, ``drag_retract`` and their windows) and the felt vs true wall
+stiffness (``felt_stiffness``, ``felt_stiffness_ratio``, ``felt_force_ratio_hold``); see that module.
 """
 
 from __future__ import annotations
@@ -38,13 +43,14 @@ import numpy as np
 from link.model import Link
 from link.receiver import Receiver
 from link.scenario import ARCHS, BilateralScenario, task_law  # noqa: F401  (re-exported)
+from experiments import verdict as _verdict
 from master.side import MasterSide
 from slave.side import SlaveSide
 
 #: 'stable' bounds for a PEA slave (SI): beyond the PEA's stroke (T_em 150 V / k = 73 um) and far beyond
 #: any force the scaled experiments reach (the RE-40 slave keeps |x| < 100 rad, |F| < 10 N·m).
-PEA_POSITION_BOUND_M = 1e-4
-PEA_FORCE_BOUND_N = 100.0
+PEA_POSITION_BOUND_M = _verdict.PEA_POSITION_BOUND_M
+PEA_FORCE_BOUND_N = _verdict.PEA_FORCE_BOUND_N
 
 
 def run(sc: BilateralScenario) -> dict[str, np.ndarray]:
@@ -235,15 +241,14 @@ def run_nodes(sc: BilateralScenario, miss_master: np.ndarray | None = None,
 
 
 def metrics(sc: BilateralScenario, rec: dict[str, np.ndarray]) -> tuple[dict, dict]:
-    """The bilateral issue's metrics and their units, from the true signals."""
+    """The bilateral issue's metrics and their units, from the true signals; ``stable`` and the keys after
+    ``reflected_stiffness`` come from the whole-run verdict (:func:`experiments.verdict.judge`)."""
     t, xm, xs, fm, fs = rec["t"], rec["x_m"], rec["x_s"], rec["f_m"], rec["f_s"]
     ep = xs - sc.alpha * xm
     ef = fm + sc.beta * fs
-    finite = all(np.all(np.isfinite(v)) for v in rec.values())
+    v = _verdict.judge(sc, rec)
+    finite = all(np.all(np.isfinite(a)) for a in rec.values())
     pea = sc.slave.plant_kind == "pea"
-    x_s_bound, f_s_bound = (PEA_POSITION_BOUND_M, PEA_FORCE_BOUND_N) if pea else (100.0, 10.0)
-    bounded = finite and np.max(np.abs(xm)) < 100 and np.max(np.abs(xs)) < x_s_bound \
-        and np.max(np.abs(fs)) < f_s_bound and np.max(np.abs(fm)) < 10
     contact = fs > 1e-6
     # contact intervals
     edges = np.flatnonzero(np.diff(contact.astype(np.int8)))
@@ -267,10 +272,6 @@ def metrics(sc: BilateralScenario, rec: dict[str, np.ndarray]) -> tuple[dict, di
     if real and steady > 0:
         fa, fb = real[0]
         first_overshoot = float(np.max(fs[fa:fb]) / steady - 1.0)
-    reentries = int(np.count_nonzero(np.diff(contact[hold].astype(np.int8)) == 1)) if hold.any() else 0
-    ptp_ok = True
-    if f_hold.size and np.mean(f_hold) > 0:
-        ptp_ok = bool(np.ptp(f_hold) < 0.5 * np.mean(f_hold))
     free = ~contact
     mvals = {
         "rms_position_error": float(np.sqrt(np.mean(ep ** 2))) if finite else math.inf,
@@ -281,8 +282,8 @@ def metrics(sc: BilateralScenario, rec: dict[str, np.ndarray]) -> tuple[dict, di
         "steady_contact_force": steady,
         "first_contact_overshoot": first_overshoot,
         "free_motion_drag": (float(np.sqrt(np.mean(fm[free] ** 2))) if free.any() else 0.0) if finite else math.inf,
-        "contact_reentries_in_hold": reentries,
-        "stable": bool(bounded and reentries <= 2 and ptp_ok),
+        "contact_reentries_in_hold": v.contact_reentries_in_hold,
+        "stable": v.stable,
         "reflected_stiffness": sc.alpha * sc.beta * sc.slave.wall.stiffness,
     }
     xu, fu = ("m", "N") if pea else ("rad", "N·m")
@@ -290,4 +291,7 @@ def metrics(sc: BilateralScenario, rec: dict[str, np.ndarray]) -> tuple[dict, di
              "peak_slave_force": fu, "force_limit": fu, "steady_contact_force": fu,
              "first_contact_overshoot": "1", "free_motion_drag": "N·m", "contact_reentries_in_hold": "1",
              "stable": "bool", "reflected_stiffness": "N·m/rad"}
+    vm, vu = v.metrics()
+    mvals.update(vm)
+    units.update(vu)
     return mvals, units

@@ -88,7 +88,8 @@ ARCH_NAMES = {"a": "force-position", "b": "force-hybrid reflex", "c": "task-base
 #: Metrics shown in report.md's tables (those that metrics() returns, in this order); all of them go to
 #: results.json/csv and get a plot.
 KEY_METRICS: tuple[str, ...] = ("rms_position_error", "max_position_error", "rms_force_error", "peak_slave_force",
-                                "steady_contact_force", "first_contact_overshoot", "free_motion_drag", "stable")
+                                "steady_contact_force", "first_contact_overshoot", "free_motion_drag", "drag_approach",
+                                "drag_retract", "felt_stiffness_ratio", "energy_net_out_max", "stable")
 
 #: Columns every record has before the metrics, and after them.
 POINT_COLUMNS = ("arch", "delay_ms", "loss", "duration_s", "seed")
@@ -662,6 +663,7 @@ def report_md(base: BilateralScenario, recs: list[dict], meta: dict) -> str:
                 cells = [_cell(r.get(k), _shown_unit(units.get(k))[1]) for k in key]
                 L.append(f"| {_num(d)} | " + " | ".join(cells) + " |")
             L.append("")
+    L += _verdict_lines(recs, units)
     failed = [r for r in recs if r.get("error")]
     if failed:
         L.append("## Failed runs")
@@ -676,6 +678,57 @@ def report_md(base: BilateralScenario, recs: list[dict], meta: dict) -> str:
         L.append(" ".join(f"[{p}]({p})" for p in meta["plots"]))
         L.append("")
     return "\n".join(L)
+
+
+def _why_not_stable(r: dict, units: dict) -> str:
+    """One line saying why a run is not stable, from the whole-run verdict's metrics
+    (:mod:`experiments.verdict`); empty for a run without them."""
+    from experiments.verdict import SIGNALS
+
+    parts = []
+    if r.get("error"):
+        parts.append("the run failed")
+    if r.get("bounded") is False:
+        parts.append("a signal is not finite or leaves its bound")
+    if r.get("hold_limit_cycle"):
+        parts.append(f"contact limit cycle in the hold ({r.get('contact_reentries_in_hold')} re-entries)")
+    i = r.get("oscillation_signal")
+    if r.get("oscillating") and isinstance(i, int) and 0 <= i < len(SIGNALS):
+        sig = SIGNALS[i]
+        u, scale = _shown_unit({"x_m": "rad", "f_m": "N·m"}.get(sig, units.get("peak_slave_force") if sig == "f_s"
+                                                             else units.get("rms_position_error")))
+        cf = r.get("oscillation_contact_fraction") or 0.0
+        g = r.get("oscillation_growth_per_cycle") or 0.0
+        parts.append(f"{r.get('oscillation_count')} oscillating signal(s), the worst {sig}: amplitude "
+                     f"{r['oscillation_amplitude'] * scale:.3g} {u} (largest "
+                     f"{(r.get('oscillation_peak_amplitude') or 0) * scale:.3g} {u}; "
+                     f"{r.get('oscillation_amplitude_ratio', 0):.3g}x its threshold) at {r.get('oscillation_frequency_hz', 0):.3g} Hz, "
+                     f"{r.get('oscillation_start_s', 0):.2f}-{r.get('oscillation_end_s', 0):.2f} s, "
+                     f"{'contact' if cf >= 0.5 else 'free space'} ({100 * cf:.0f} % in contact), x{g:.3g} a cycle")
+    if r.get("saturated_long"):
+        parts.append("actuator saturated: master {:.1f} % (longest {:.1f} ms), slave {:.1f} % (longest {:.1f} ms)"
+                     .format(100 * (r.get("saturation_fraction_master") or 0),
+                             1e3 * (r.get("saturation_longest_master_s") or 0),
+                             100 * (r.get("saturation_fraction_slave") or 0),
+                             1e3 * (r.get("saturation_longest_slave_s") or 0)))
+    return "; ".join(parts)
+
+
+def _verdict_lines(recs: list[dict], units: dict) -> list[str]:
+    """report.md's section on the runs that are not stable: why, from the whole-run verdict."""
+    bad = [r for r in recs if r.get("stable") is not True]
+    L = ["## Why not stable", ""]
+    L.append("`stable` is the whole-run verdict (`experiments/verdict.py`): finite and bounded, no contact limit "
+             "cycle in the hold (the thesis's test), no growing or sustained oscillation of x_m, x_s, f_m or f_s "
+             "anywhere in the run, no actuator saturated for long.")
+    L.append("")
+    if not bad:
+        L.append("Every run is stable.")
+    for r in bad:
+        L.append(f"- {r['arch']}, {_num(r['delay_ms'])} ms, loss {_num(r['loss'])}: "
+                 f"{_why_not_stable(r, units) or 'not stable'}")
+    L.append("")
+    return L
 
 
 def summary_table(recs: list[dict]) -> str:
