@@ -51,6 +51,7 @@ import time
 import numpy as np
 
 from common.bilateral import PeerSample
+from common.jit import announce
 from common.messages import REASONS, MasterMsg, RejectCounter, SlaveMsg, _mac, try_decode
 from common.params import Params, param
 from link import kernels as K
@@ -220,6 +221,24 @@ class Node:
         self.estop_latch = estop.latch if estop is not None else EstopLatch()
         self.safe_entry_ticks: list[int] = []
         self.overload_entries: list[dict] = []
+        self._warm()
+
+    def _warm(self) -> None:
+        """Call every kernel the loop calls once, on copies of this node's state, so that a real-time process
+        loads (or, on a fresh checkout, compiles) the compiled code here, before its start time, never in its
+        loop (issue 10, item 3). The copies have the state's dtypes and layouts, hence the loop's signatures."""
+        announce("a node (link model, receiver, policy, wire)")
+        ni, nf, qi, qf = self.ni.copy(), self.nf.copy(), self.qi.copy(), self.qf.copy()
+        buf = np.zeros(K.MSG_MAX_FRAME, np.uint8)
+        frame = memoryview(buf)[:K.node_write(ni, nf, buf, 0, 0.0, 0.0, 0.0, 0.0, 0)].tobytes()
+        K.node_read(ni, nf, qi, qf, _NO_FRAME, 0, 0, 0.0, False, False, 0.0, 1.0)
+        K.node_read(ni, nf, qi, qf, frame, 1, 1, 0.0, False, False, 0.0, 1.0)
+        K.node_supervise(ni, nf, 1, False, 0.0, 1.0)
+        K.node_timing(ni, nf, 2, True)
+        cap = int(ni[K.N_CAP])
+        K.wire_decode(frame, self._tag, qi[2 * cap, K.H_PAY:], qf[2 * cap])
+        o = int(ni[K.N_O_LS])
+        K.mt_random(ni[o:o + K.LK_LEN][K.LK_MT:])      # a burst-loss window's first draw (at a fault edge)
 
     # -- state arrays ------------------------------------------------------------------------------------
     def _alloc(self, cap: int) -> None:
