@@ -52,8 +52,10 @@ def _viewer_available() -> bool:
 
 
 def run_demo(out: Path | None = None, scenario: str | None = None, overrides=(), duration_s: float | None = None,
-             rerun: str | None = None, extra_args=(), timeout_s: float = 150.0, quiet: bool = False,
+             rerun: str | None = None, extra_args=(), timeout_s: float | None = None, quiet: bool = False,
              secure: str | None = None) -> int:
+    """Run the demo; ``timeout_s`` (default: the run's duration + the sides' 60 s wait for each other + 60 s
+    for start-up and shutdown on a loaded machine) is when the sides are stopped if they are still running."""
     if secure:      # the secure profile (docs/security.md): check it for both roles before starting anything
         from link.secure import load_profile
         for r in ("slave", "master"):
@@ -68,6 +70,8 @@ def run_demo(out: Path | None = None, scenario: str | None = None, overrides=(),
         raise ConfigError(f"--duration-s: must be a positive number of seconds, got {duration_s!r}")
     if rerun is not None and rerun not in ("spawn", "save", "off"):
         raise ConfigError(f"--rerun: expected spawn, save or off, got {rerun!r}")
+    if timeout_s is None:     # a fixed 150 s cut every run longer than about 90 s short (found by the campaign)
+        timeout_s = (duration_s if duration_s is not None else sc.duration_s) + 60.0 + 60.0
     del sc
     out = Path(out or f"runs/demo-{time.strftime('%Y%m%d-%H%M%S')}")
     out.mkdir(parents=True, exist_ok=True)
@@ -195,6 +199,18 @@ def _report(out: Path, procs: dict, rc: dict, quiet: bool, interrupted: bool = F
                                                           "interrupted": interrupted}, indent=2, default=str))
         except Exception as e:  # a report problem must not hide the run
             metrics = {"error": str(e)}
+    safety = _safety_faults(sc, rec, metrics) if (metrics and "error" not in metrics and not interrupted) else []
+    if metrics and metrics.get("stable") is False and not interrupted:
+        faults["slave"] = faults["slave"] + ["the bilateral verdict calls the run unstable (metrics.json)"]
+    if safety:
+        faults["slave"] = faults["slave"] + safety
+        try:            # metrics.json carries them too
+            mj = json.loads((out / "metrics.json").read_text())
+            mj["faults"] = faults
+            mj["safety_violations"] = safety
+            (out / "metrics.json").write_text(json.dumps(mj, indent=2, default=str))
+        except (OSError, ValueError):
+            pass
     if not quiet:
         print("")
         print(f"{'':28}{'master':>18}{'slave':>18}")
@@ -239,5 +255,40 @@ def _report(out: Path, procs: dict, rc: dict, quiet: bool, interrupted: bool = F
         print(f"run folder: {out}")
     if interrupted:
         return 130
+    if safety:
+        if not quiet:
+            print(f"demo: error: the slave broke a safety limit ({safety[0]})")
+        return 5
     ok = all(v == 0 for v in rc.values()) and all(sums.values())
     return 0 if ok else 1
+
+
+#: a peak slave force above this multiple of its limit is a safety violation (issue 9's goal: <= 1.1x)
+FORCE_LIMIT_FACTOR = 1.1
+#: how far outside its workspace the slave may overshoot (fraction of the workspace's span) before it is one
+WORKSPACE_MARGIN = 0.1
+
+
+def _safety_faults(sc, rec: dict, metrics: dict) -> list[str]:
+    """FAULT lines for what must never happen, from the true signals: the slave's force above
+    FORCE_LIMIT_FACTOR x its limit, the slave outside its workspace by more than WORKSPACE_MARGIN of the span
+    (a runaway meets both), a non-finite position. Before this, a slave that ran away
+    to -18,665 rad at 262x its force limit exited 0 with no FAULT line (the overload campaign's unguarded runs)."""
+    out = []
+    lim = metrics.get("force_limit")
+    peak = metrics.get("peak_slave_force")
+    if lim and peak is not None and peak > FORCE_LIMIT_FACTOR * lim:
+        out.append(f"safety: the slave's contact force peaked at {peak * 1e3:.1f} mN·m, {peak / lim:.2f}x its "
+                   f"{lim * 1e3:.1f} mN·m limit (allowed: {FORCE_LIMIT_FACTOR}x)")
+    import numpy as np
+
+    lo, hi, _ = sc.slave.reference_limits()
+    x = rec["x_s"]
+    if len(x) and math.isfinite(lo) and math.isfinite(hi):
+        span = hi - lo
+        x_min, x_max = float(np.min(x)), float(np.max(x))
+        if x_min < lo - WORKSPACE_MARGIN * span or x_max > hi + WORKSPACE_MARGIN * span:
+            out.append(f"safety: the slave left its workspace [{lo:g}, {hi:g}]: from {x_min:.3f} to {x_max:.3f}")
+    if len(x) and not np.all(np.isfinite(x)):
+        out.append("safety: the slave's position became non-finite")
+    return out

@@ -211,3 +211,23 @@ def test_estop_keys_reach_both_sides_through_their_local_sockets(tmp_path):
         assert res["both"] and {e["via"] for e in res["sides"].values()} == {"local"}, res
         assert _describe(res).startswith("applied by both sides (master ")
     assert [res["command"] for res in kc.results] == ["stop", "clear"]
+
+
+def test_a_runaway_or_a_force_beyond_its_limit_is_a_fault_line_and_exit_5():
+    """The overload campaign's unguarded runs: a slave at -18,665 rad and 262x its force limit exited 0 with no
+    FAULT line. Now both are safety faults (the demo exits 5); a run inside its limits has none."""
+    import numpy as np
+
+    from experiments.lockstep import BilateralScenario
+    from teleop.demo import _safety_faults, default_scenario_path
+    from common.config import load_toml, merge
+
+    sc = merge(BilateralScenario(), load_toml(default_scenario_path()))
+    lo, hi, _ = sc.slave.reference_limits()
+    lim = sc.slave.force_limit
+    calm = {"x_s": np.linspace(lo, 0.9 * hi, 1000)}
+    assert _safety_faults(sc, calm, {"force_limit": lim, "peak_slave_force": 1.05 * lim}) == []
+    away = {"x_s": np.concatenate([np.zeros(10), np.linspace(0.0, -18665.0, 100)])}
+    got = _safety_faults(sc, away, {"force_limit": lim, "peak_slave_force": 262 * lim})
+    assert len(got) == 2 and "262.00x" in got[0] and "left its workspace" in got[1], got
+    assert _safety_faults(sc, {"x_s": np.array([0.0, np.nan])}, {"force_limit": lim, "peak_slave_force": 0.0})
