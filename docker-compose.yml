@@ -16,7 +16,9 @@
 # connect=rerun+http://host.docker.internal:9876/proxy), TELEOP_SLAVE_PORT / TELEOP_LINK_PORT (host ports,
 # bound to 127.0.0.1 only), TELEOP_CPU_RT_RUNTIME / TELEOP_CPU_RT_PERIOD (the real-time budget, see below).
 #
-# From the host: `teleop estop --session compose --connect tcp/127.0.0.1:7447` (the slave's published port),
+# From the host: `teleop estop --session compose` (through the shared e-stop directory, TELEOP_ESTOP_DIR, default
+# /tmp/teleop-estop-0: as root; otherwise add --connect tcp/127.0.0.1:7447, the slave's published port),
+# `: > /tmp/teleop-estop-0/compose.stop` (the instant stop, a shell builtin),
 # `teleop link get --session compose --connect tcp/127.0.0.1:7448` (relay profile), any Zenoh client.
 #
 # Real time: the sides try SCHED_FIFO (cap_add SYS_NICE), mlockall (cap_add IPC_LOCK) and pin their threads.
@@ -39,10 +41,15 @@ x-teleop: &teleop
   volumes:
     - ./experiments/scenarios:/scenarios:ro
     - ${TELEOP_RUNS:-./runs/compose}:/runs
+    # the host's e-stop directory: each side binds its local stop socket there and watches <session>.stop, so
+    # `teleop estop --session compose` and `: > /tmp/teleop-estop-0/compose.stop` on the host (as root) reach
+    # the loops without Zenoh (link/estop.py; create it first with mode 0700, as make compose-demo does)
+    - ${TELEOP_ESTOP_DIR:-/tmp/teleop-estop-0}:/estop
   extra_hosts:
     - "host.docker.internal:host-gateway"
   environment:
     OPENBLAS_NUM_THREADS: "1"
+    TELEOP_ESTOP_DIR: /estop
 
 # Health checks (python -m link.health: the liveliness token teleop/compose/alive/<role>, asked through a Zenoh
 # endpoint) on the services others depend on. Each check is a short Python process (~0.2 s of CPU): every 5 s,

@@ -288,7 +288,11 @@ def run(e: Engine, base: str, out: Path, profile: str = "inline", project: str |
     if ov:
         files.append(ov)
     ports = {"TELEOP_SLAVE_PORT": str(free_port()), "TELEOP_LINK_PORT": str(free_port())}
-    env = dict(os.environ, BASE=base, TELEOP_IMAGE=image, TELEOP_RUNS=str(out), **ports)
+    # the e-stop directory the side containers share with the host (docker-compose.yml): one per run, mode 0700
+    estop_dir = out / "estop"
+    estop_dir.mkdir(mode=0o700, parents=True, exist_ok=True)
+    env = dict(os.environ, BASE=base, TELEOP_IMAGE=image, TELEOP_RUNS=str(out), TELEOP_ESTOP_DIR=str(estop_dir),
+               **ports)
     if not rt_why:      # docker-compose.yml's variables: each side container's share of the daemon's budget
         env.update(TELEOP_CPU_RT_RUNTIME=f"{SIDE_RT_US * rt_period_us // 1000000}us",
                    TELEOP_CPU_RT_PERIOD=f"{rt_period_us}us")
@@ -334,7 +338,8 @@ def run(e: Engine, base: str, out: Path, profile: str = "inline", project: str |
             teleop = Path(sys.executable).with_name("teleop")
             cmd = [str(teleop)] if teleop.exists() else [sys.executable, "-m", "teleop.cli"]
             h = subprocess.run(cmd + ["estop", "--session", "compose", "--connect", ep],
-                               capture_output=True, text=True, timeout=60, cwd=ROOT)
+                               capture_output=True, text=True, timeout=60, cwd=ROOT,
+                               env=dict(os.environ, TELEOP_ESTOP_DIR=str(estop_dir)))
             r.estop = f"rc {h.returncode}: {(h.stdout + h.stderr).strip()}"
         for s in sides:
             try:
