@@ -165,16 +165,22 @@ _COLD_SNIPPET = ("import time; t0 = time.perf_counter(); import master.side, sla
 
 def time_cold_warm() -> dict:
     """Cold compilation (fresh NUMBA_CACHE_DIR) and warm start-up of the side kernels, in subprocesses: the
-    import of both sides, plus building and stepping a side of every architecture once."""
+    import of both sides, plus building (which compiles or loads the step kernels) and stepping a side of
+    every architecture once. Wall time and the child's CPU time (user + system, what a quiet machine would
+    see as wall time)."""
+    import resource
     root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
     with tempfile.TemporaryDirectory() as cache:
         env = dict(os.environ, NUMBA_CACHE_DIR=cache)
         res = {}
         for label in ("cold", "warm"):
+            r0 = resource.getrusage(resource.RUSAGE_CHILDREN)
             t0 = time.perf_counter()
             out = subprocess.run([sys.executable, "-c", _COLD_SNIPPET], cwd=root, env=env, capture_output=True,
                                  text=True, check=True).stdout.split()
+            r1 = resource.getrusage(resource.RUSAGE_CHILDREN)
             res[f"{label}_process_s"] = time.perf_counter() - t0
+            res[f"{label}_process_cpu_s"] = (r1.ru_utime - r0.ru_utime) + (r1.ru_stime - r0.ru_stime)
             res[f"{label}_import_s"], res[f"{label}_first_steps_s"] = float(out[0]), float(out[1])
     res["case"] = "cold_warm"
     return res
