@@ -32,12 +32,17 @@ Oscillation
     either. Consecutive turning points at most :data:`MAX_HALF_PERIOD_S` apart form an **episode**
     (:func:`episodes`); an episode of at least :data:`MIN_CYCLES` full cycles is an oscillation when it is
 
-    * growing: the swings grow by 5 % a cycle or more (a log-linear fit of swing against time; a
-      constant limit cycle reads within 2 % of 1), or
+    * growing: the swings grow by 5 % a cycle or more (a log-linear fit of swing against time, over the
+      swings after the first cycle, in which any ring builds up as its excitation reaches it; a constant
+      limit cycle reads within 2 % of 1), or
     * sustained: it lasts :data:`SUSTAIN_S` (1 s) or more, whatever its decay: the issue asks both devices to
       settle within 1 s, and a ring that outlasts that is not settled, or
     * unfinished: it is still going when the run ends (its last turning point within one
       :data:`MAX_HALF_PERIOD_S` of the end) and it is not clearly decaying (less than 10 % a cycle).
+
+    Growing and unfinished need :data:`MIN_CYCLES` cycles after the first to be judged: a ring that the end of
+    the record cuts after three cycles (the PEA pair's master rings for ~0.1 s at each corner of the operator's
+    intent, and its run ends 40 ms after the last corner) is too short to tell from a settling one.
 
     A decaying ring (first contact, a release) that dies out within 1 s is not an oscillation. An episode's
     amplitude is half the median swing (peak, not peak-to-peak, for a sinusoid its amplitude), its frequency
@@ -343,21 +348,25 @@ def episodes(t: np.ndarray, y: np.ndarray, h: float, signal: str = "y", contact:
         cycles = (idx.size - 1) / 2.0
         freq = 1.0 / float(np.median(half[1:] + half[:-1]))     # a full period: two consecutive halves
         tm = 0.5 * (te[1:] + te[:-1])
-        slope = np.polyfit(tm, np.log(sw), 1)[0] if sw.size >= 2 and np.ptp(tm) > 0 else 0.0
+        # growth per cycle from a log-linear fit of the swings, leaving out the first cycle (two swings): any
+        # ring builds up over its first cycle as the excitation (a keyframe corner, a contact) reaches it
+        judged = sw.size - 2 >= 2 * min_cycles
+        g_sw, g_tm = (sw[2:], tm[2:]) if judged else (sw, tm)
+        slope = np.polyfit(g_tm, np.log(g_sw), 1)[0] if g_sw.size >= 2 and np.ptp(g_tm) > 0 else 0.0
         growth = float(math.exp(min(slope / freq, 50.0)))
         duration = float(te[-1] - te[0])
-        if growth >= GROWING_PER_CYCLE:
+        if judged and growth >= GROWING_PER_CYCLE:
             kind = "growing"
         elif duration >= SUSTAIN_S:
             kind = "sustained"
-        elif t_end - te[-1] <= MAX_HALF_PERIOD_S and growth >= DECAYING_PER_CYCLE:
+        elif judged and t_end - te[-1] <= MAX_HALF_PERIOD_S and growth >= DECAYING_PER_CYCLE:
             kind = "unfinished"
         else:
             kind = "settling"
         cf = float(np.mean(contact[idx[0]:idx[-1] + 1])) if contact is not None else 0.0
         out.append(Episode(signal=signal, start_s=float(te[0]), end_s=float(te[-1]), cycles=cycles,
-                           amplitude=0.25 * float(np.median(sw[1:] + sw[:-1])), frequency_hz=freq, growth_per_cycle=growth,
-                           max_swing=float(np.max(sw)), threshold=float(h), contact_fraction=cf, kind=kind))
+                           amplitude=0.25 * float(np.median(sw[1:] + sw[:-1])), frequency_hz=freq,
+                           growth_per_cycle=growth, max_swing=float(np.max(sw)), threshold=float(h), contact_fraction=cf, kind=kind))
     return out
 
 
