@@ -64,12 +64,16 @@ next message sent; :func:`set_params` (or :meth:`Link.set_params`) does the same
 already in flight keep the release tick they were scheduled with; with ``reorder=False`` messages sent
 after a delay decrease still queue behind them.
 
-Per-tick cost: a tick with nothing to release and nothing sent performs a few attribute loads and
-comparisons (about 0.06 us in :meth:`Link.step` on a non-PGO CPython 3.11); one message in and one out per
-tick through a 20 ms, 1 % loss link costs about 0.65 us. In-flight messages sit in a ``deque``
-(``reorder=False``: release ticks are non-decreasing) or a binary heap (``reorder=True``). Random numbers
-come from the state's ``random.Random(seed)``, drawn in a fixed order (see :func:`_ingest`), so a run is
-exactly reproducible for a seed and a sequence of inputs; the draws do not depend on ``reorder``.
+Compiled (issue 10): the step is :func:`link.kernels.lk_step` (ingest, then release) over the state arrays of
+:class:`LinkState`; this module keeps the parameters, their conversion to ticks, the fault timeline's edges
+(adopted in Python, once per edge) and, for opaque messages, a dict from each scheduled copy's order to its
+message. In-flight messages sit in one binary heap ordered by (release tick, order): without reordering the
+rows are pushed in that order already, so it releases exactly what the FIFO deque of the Python model did.
+Random numbers are CPython's ``random.Random(seed)`` stream, reproduced bit for bit by
+:func:`link.kernels.mt_random` (MT19937 seeded from ``random.Random(seed).getstate()``), drawn in a fixed
+order (see :func:`_step`), so a run is exactly reproducible for a seed and a sequence of inputs and equal to
+the Python model's; the draws do not depend on ``reorder``. A node (:mod:`link.node`) calls the kernels on
+its own state, with decoded frames as the queue's payload rows, and no Python per message.
 """
 
 from __future__ import annotations
