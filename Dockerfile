@@ -40,7 +40,10 @@ COPY teleop ./teleop
 RUN /opt/teleop/bin/pip install --no-cache-dir --disable-pip-version-check --quiet --no-deps \
         --no-build-isolation . \
     && rm -rf build *.egg-info \
-    && /opt/teleop/bin/python -c "import link.health, master, slave, zenoh, rerun"
+    && /opt/teleop/bin/python -c "import link.health, master, slave, zenoh, rerun" \
+    && /opt/teleop/bin/python -m teleop.warm
+# ^ the compiled core goes into the image (numba's cache beside the installed sources): a container that
+# compiled at start took ~100 s and failed its health checks
 # /app stays the working directory, but `python` imports the installed copy (site-packages) either way.
 # HOME=/tmp: matplotlib's and rerun's caches need a writable home whatever the user id.
 ENV PATH=/opt/teleop/bin:$PATH OPENBLAS_NUM_THREADS=1 PYTHONUNBUFFERED=1 HOME=/tmp CI=1

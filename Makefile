@@ -15,16 +15,20 @@ $(STAMP): pyproject.toml
 
 setup: $(STAMP)
 
-## make demo: the main job (see README)
+## make demo: the main job (see README). Every target first compiles the simulation core once (numba, cached
+## on disk next to the sources: about 100 s on a fresh checkout of a loaded 2-core machine, seconds afterwards)
 demo: $(STAMP)
+	$(BIN)/python -m teleop.warm
 	$(BIN)/teleop demo
 
 ## make test: the test suite
 test: $(STAMP)
+	$(BIN)/python -m teleop.warm
 	$(BIN)/python -m pytest -q
 
 ## make bench: performance figures (not part of the test suite)
 bench: $(STAMP)
+	$(BIN)/python -m teleop.warm
 	$(BIN)/python -m bench
 
 clean:

@@ -9,6 +9,14 @@ import os
 import common  # noqa: F401
 import pytest
 
+
+def pytest_sessionstart(session):
+    """Compile (or load) the simulation core once before any test: test processes started together on a cold
+    cache (a fresh checkout) would each compile it for about 100 s (`make test` has done this already)."""
+    from teleop.warm import warm
+
+    warm(quiet=True)
+
 #: Bound of the session-wide harness of TELEOP_TEST_LOAD; a new one starts before the next test after it ran out.
 SESSION_LOAD_BOUND_S = 600.0
 #: Bound of the harness of one test using ``load_harness``.

@@ -16,8 +16,14 @@ import pytest
 
 from experiments import golden
 
-#: cases compared to experiments.golden.REL_TOL relative instead of bit for bit (name -> why); none today
-REL_TOL_CASES: dict[str, str] = {}
+_SPLIT = ("the wall-crossing split step's exp(A tau) is computed in the compiled plant kernel (a balanced Pade-13 "
+          "scaling and squaring, common/plants.py expm_small) instead of scipy's expm, which compiled code cannot "
+          "call: it agrees with scipy to ~1.6e-15 relative; on crossing ticks x_s differs by <= 1.9e-15 absolute, "
+          "small forces by <= 2.6e-11 relative; every quantised signal (encoder readings, modes, safe and overload "
+          "flags, ages) stays bit-identical")
+#: cases compared to experiments.golden.REL_TOL relative instead of bit for bit (name -> why)
+REL_TOL_CASES: dict[str, str] = {c: _SPLIT for c in ("arch_a", "arch_b", "arch_c", "pea_b", "multilateral",
+                                                     "miss_b")}
 
 
 def _t(stored: dict, i: int) -> str:
