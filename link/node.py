@@ -52,7 +52,8 @@ import numpy as np
 
 from common.bilateral import PeerSample
 from common.jit import announce
-from common.messages import REASONS, MasterMsg, RejectCounter, SlaveMsg, _mac, try_decode
+from common.messages import (MAC_LEN, MAX_FRAME_LEN, MIN_KEY_LEN, MIN_PAYLOAD_LEN, REASONS, MasterMsg,
+                             RejectCounter, SlaveMsg, _compare, _mac, try_decode)
 from common.params import Params, param
 from link import kernels as K
 from link.estop import EstopLatch
@@ -131,6 +132,36 @@ def _sender_words(b: bytes) -> list[int]:
     """A sender's bytes as the payload row's 8 little-endian words (as :func:`link.kernels.wire_decode`)."""
     b = b.ljust(64, b"\0")
     return [int.from_bytes(b[8 * w:8 * w + 8], "little") for w in range(8)]
+
+
+def decode_frame(frame, expected_type, key, ri: np.ndarray, rf: np.ndarray) -> None:
+    """Decode one frame into the payload row ``ri`` / ``rf`` (``P_REASON``: ``P_OK`` or the reject reason's
+    index in :data:`common.messages.REASONS`), as :func:`common.messages.try_decode` decides: frames in the
+    layout nodes send go through the compiled :func:`link.kernels.wire_decode` (after the length and HMAC
+    checks in Python when signed), everything else through ``try_decode`` itself, which names the reason."""
+    if type(frame) is bytes:
+        tag = 1 if expected_type is MasterMsg else 2
+        if key is None:
+            if K.wire_decode(frame, tag, ri, rf) == K.P_OK:
+                return
+        elif (type(key) in (bytes, bytearray) and len(key) >= MIN_KEY_LEN
+              and MIN_PAYLOAD_LEN + MAC_LEN <= len(frame) <= MAX_FRAME_LEN):
+            payload = frame[:-MAC_LEN]
+            if _compare(_mac(key, payload), frame[-MAC_LEN:]) and K.wire_decode(payload, tag, ri, rf) == K.P_OK:
+                return
+    msg, reason = try_decode(frame, expected_type, key)
+    if msg is None:
+        ri[K.P_REASON] = _REASON_INDEX[reason]
+        return
+    snd = msg.sender.encode()
+    ri[K.P_REASON] = K.P_OK
+    ri[K.P_EPOCH], ri[K.P_SEQ], ri[K.P_SENT] = msg.epoch, msg.seq, msg.sent_tick
+    ri[K.P_MODE] = getattr(msg, "mode", 0)
+    ri[K.P_FLAGS] = msg.flags
+    ri[K.P_SLEN] = len(snd)
+    ri[K.P_SND:K.P_SND + 8] = _sender_words(snd)
+    rf[K.Q_TIME], rf[K.Q_POS], rf[K.Q_VEL], rf[K.Q_FORCE] = msg.send_time_s, msg.position, msg.velocity, msg.force
+    rf[K.Q_LIMIT] = getattr(msg, "force_limit", 0.0)
 
 
 class Node:
@@ -274,25 +305,8 @@ class Node:
             cap = int(self.ni[K.N_CAP])
         qi, qf = self.qi, self.qf
         base = 2 * cap
-        key = self.key
         for j, f in enumerate(frames):
-            ri, rf = qi[base + j, K.H_PAY:], qf[base + j]
-            if key is None and type(f) is bytes and K.wire_decode(f, self._tag, ri, rf) == K.P_OK:
-                continue
-            msg, reason = try_decode(f, self.expect, key)
-            if msg is None:
-                ri[K.P_REASON] = _REASON_INDEX[reason]
-                continue
-            snd = msg.sender.encode()
-            ri[K.P_REASON] = K.P_OK
-            ri[K.P_EPOCH], ri[K.P_SEQ], ri[K.P_SENT] = msg.epoch, msg.seq, msg.sent_tick
-            ri[K.P_MODE] = getattr(msg, "mode", 0)
-            ri[K.P_FLAGS] = msg.flags
-            ri[K.P_SLEN] = len(snd)
-            ri[K.P_SND:K.P_SND + 8] = _sender_words(snd)
-            rf[K.Q_TIME], rf[K.Q_POS], rf[K.Q_VEL], rf[K.Q_FORCE] = (msg.send_time_s, msg.position,
-                                                                     msg.velocity, msg.force)
-            rf[K.Q_LIMIT] = getattr(msg, "force_limit", 0.0)
+            decode_frame(f, self.expect, self.key, qi[base + j, K.H_PAY:], qf[base + j])
 
     def _estop_tick(self, k: int, now: float) -> bool:
         """The latch sees this tick's accepted peer flags (the changes only), then the channel is polled."""

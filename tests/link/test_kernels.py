@@ -23,10 +23,11 @@ import numpy as np
 import pytest
 
 from common import messages_fuzz as F
-from common.messages import MasterMsg, SlaveMsg, encode_master_fields, encode_slave_fields, try_decode
+from common.messages import (REASONS, MasterMsg, SlaveMsg, _mac, encode_master_fields, encode_slave_fields,
+                             try_decode)
 from link import kernels as K
 from link.model import Link, LinkFault, LinkParams, seed_state
-from link.node import Node, NodeParams
+from link.node import Node, NodeParams, decode_frame
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import reference_link_model as R  # noqa: E402
@@ -120,24 +121,25 @@ def test_compiled_frames_are_the_msgpack_encoders_bytes(role):
 
 
 def _node_decode(frame, expected_type, key):
-    """What a node makes of a frame (its decode step: the compiled fast path, else try_decode), as a
-    (msg, reason) pair for the fuzz oracle."""
-    if key is None and type(frame) is bytes and expected_type in (MasterMsg, SlaveMsg):
-        ri, rf = np.zeros(K.P_LEN, np.int64), np.zeros(K.Q_LEN)
-        if K.wire_decode(frame, 1 if expected_type is MasterMsg else 2, ri, rf) == K.P_OK:
-            sender = b"".join(int(w).to_bytes(8, "little") for w in ri[K.P_SND:K.P_SND + 8])[:ri[K.P_SLEN]]
-            common = dict(sender=sender.decode(), epoch=int(ri[K.P_EPOCH]), seq=int(ri[K.P_SEQ]),
-                          sent_tick=int(ri[K.P_SENT]), send_time_s=float(rf[K.Q_TIME]),
-                          position=float(rf[K.Q_POS]), velocity=float(rf[K.Q_VEL]), force=float(rf[K.Q_FORCE]),
-                          flags=int(ri[K.P_FLAGS]))
-            if expected_type is MasterMsg:
-                msg = MasterMsg(**common)
-            else:
-                msg = SlaveMsg(**common, force_limit=float(rf[K.Q_LIMIT]), mode=int(ri[K.P_MODE]))
-            ref, why = try_decode(frame, expected_type, key)
-            assert why is None and F.same_message(ref, msg), (frame, ref, why, msg)
-            return msg, None
-    return try_decode(frame, expected_type, key)
+    """What a node makes of a frame (:func:`link.node.decode_frame`: the compiled fast path, else try_decode),
+    as a (msg, reason) pair for the fuzz oracle; an accepted frame must be what try_decode accepts."""
+    if expected_type not in (MasterMsg, SlaveMsg):
+        return try_decode(frame, expected_type, key)      # a node always expects its peer's type
+    ri, rf = np.zeros(K.P_LEN, np.int64), np.zeros(K.Q_LEN)
+    decode_frame(frame, expected_type, key, ri, rf)
+    if ri[K.P_REASON] != K.P_OK:
+        return None, list(REASONS)[int(ri[K.P_REASON])]
+    sender = b"".join(int(w).to_bytes(8, "little") for w in ri[K.P_SND:K.P_SND + 8])[:ri[K.P_SLEN]]
+    common = dict(sender=sender.decode(), epoch=int(ri[K.P_EPOCH]), seq=int(ri[K.P_SEQ]),
+                  sent_tick=int(ri[K.P_SENT]), send_time_s=float(rf[K.Q_TIME]), position=float(rf[K.Q_POS]),
+                  velocity=float(rf[K.Q_VEL]), force=float(rf[K.Q_FORCE]), flags=int(ri[K.P_FLAGS]))
+    if expected_type is MasterMsg:
+        msg = MasterMsg(**common)
+    else:
+        msg = SlaveMsg(**common, force_limit=float(rf[K.Q_LIMIT]), mode=int(ri[K.P_MODE]))
+    ref, why = try_decode(frame, expected_type, key)
+    assert why is None and F.same_message(ref, msg), (frame, ref, why, msg)
+    return msg, None
 
 
 def test_the_nodes_decoding_passes_the_message_fuzz_oracle():
@@ -145,7 +147,8 @@ def test_the_nodes_decoding_passes_the_message_fuzz_oracle():
     assert rep.failures == 0, rep
 
 
-def test_the_fast_path_takes_the_frames_nodes_send_and_gives_the_same_values():
+@pytest.mark.parametrize("key", [None, bytes(range(32))])
+def test_the_fast_path_takes_the_frames_nodes_send_and_gives_the_same_values(key):
     rng = random.Random(5)
     for _ in range(3000):
         msg = F.random_message(rng)
@@ -156,9 +159,13 @@ def test_the_fast_path_takes_the_frames_nodes_send_and_gives_the_same_values():
         ri, rf = np.zeros(K.P_LEN, np.int64), np.zeros(K.Q_LEN)
         tag = 1 if type(msg) is MasterMsg else 2
         assert K.wire_decode(frame, tag, ri, rf) == K.P_OK, msg
-        out, why = _node_decode(frame, type(msg), None)
-        assert why is None and F.same_message(out, msg)
         assert K.wire_decode(frame, 3 - tag, ri, rf) == K.P_UNDECODED     # the other type: try_decode says why
+        if key is not None:
+            frame += _mac(key, frame)
+        out, why = _node_decode(frame, type(msg), key)
+        assert why is None and F.same_message(out, msg)
+        other = SlaveMsg if type(msg) is MasterMsg else MasterMsg
+        assert _node_decode(frame, other, key) == (None, "unexpected_type")
 
 
 _SCRIPT = """
