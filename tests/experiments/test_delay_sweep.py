@@ -58,11 +58,37 @@ def test_reflex_peak_close_to_limit(grid):
     assert worst <= 1.1, worst
 
 
+#: (c) at 500 ms, every loss: not stable under the whole-run verdict (issue 11 part 1; the hold-window rule
+#: called it stable). No oscillation: the task-based law drags the operator with the master's full torque
+#: (RMS 139 mN·m during the approach, 156 mN·m in the retract, 4.6-5.2x the force limit), its current at the
+#: 10 A rail 16 % of the run, up to 13-18 ms at a stretch (the verdict's bound: 10 ms, 1 %). A finding for the
+#: gains (issue 11 part 3), kept visible as a strict xfail until they fix it.
+C_SATURATED_AT = [(500, l) for l in LOSSES]
+
+
 def test_task_based_stable_everywhere_and_transparent_at_zero(grid):
     recs, _ = grid
     for d in DELAYS:
         for l in LOSSES:
-            assert recs[("c", d, l)]["stable"], (d, l)
+            if (d, l) not in C_SATURATED_AT:
+                assert recs[("c", d, l)]["stable"], (d, l)
     r = recs[("c", 0, 0.0)]
     assert r["rms_position_error"] <= 2e-3
     assert r["rms_force_error"] <= 2e-3
+
+
+def test_task_based_at_500ms_fails_only_by_saturation(grid):
+    """What makes (c) at 500 ms not stable: its master's amplifier, not an oscillation or the hold."""
+    recs, _ = grid
+    for key in C_SATURATED_AT:
+        r = recs[("c",) + key]
+        assert r["bounded"] and not r["hold_limit_cycle"] and not r["oscillating"], key
+        assert r["saturated_long"] and r["saturation_fraction_master"] >= 0.1, key
+        assert r["drag_approach"] >= 3 * r["force_limit"], key
+
+
+@pytest.mark.xfail(strict=True, reason="(c) at 500 ms saturates the master's current 16 % of the run while it "
+                                       "drags the operator (see C_SATURATED_AT): a finding for issue 11's gains")
+def test_task_based_stable_at_500ms(grid):
+    recs, _ = grid
+    assert all(recs[("c",) + key]["stable"] for key in C_SATURATED_AT)
