@@ -750,12 +750,22 @@ class LocalChannel:
 
     def reply(self, addr: str, frame: bytes) -> bool:
         try:
-            self._sendto(frame, socket.MSG_DONTWAIT, addr)
+            self._sendto(frame, socket.MSG_DONTWAIT, self._local_addr(addr))
             self.replies += 1
             return True
         except OSError:
             self.send_errors += 1
             return False
+
+    def _local_addr(self, addr: str) -> str:
+        """The sender's socket as this process sees it. A sender that shares the directory through another mount
+        (the host's `teleop estop` writing into a compose side's /estop) gives its own path, which does not
+        exist here; the same name in this side's directory is that socket (only names in this directory are
+        tried, so a reply never goes anywhere else)."""
+        if not addr or os.path.dirname(addr) == self.dir or os.path.exists(addr):
+            return addr
+        mine = os.path.join(self.dir, os.path.basename(addr))
+        return mine if os.path.exists(mine) else addr
 
     def send_peers(self, frame: bytes) -> int:
         """Send ``frame`` to every other side socket of the session in the directory; the number reached."""

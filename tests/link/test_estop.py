@@ -1021,3 +1021,28 @@ def test_stop_under_load_is_applied_by_both_sides_fast_and_the_zenoh_path_is_not
                                                 for k, v in figures.items()))
     assert max(figures["local"]) < 250.0 and max(figures["console"]) < 250.0     # generous: goal 50 ms
     assert min(figures["zenoh"]) > max(figures["local"] + figures["console"])   # the failing path, same load
+
+
+def test_a_reply_to_a_sender_seen_through_another_mount_goes_to_the_same_name_here(sock_dir):
+    """Compose: the host's `teleop estop` binds /tmp/teleop-estop-0/.tool-X.sock, the side in its container
+    sees that directory as /estop and receives the host's path as the sender address, which does not exist
+    there; the acknowledgement goes to the same name in the side's own directory (measured before the fix: the
+    stop applied in both containers 1.4-3.8 ms after the command, but neither acknowledgement came back)."""
+    import socket as so
+
+    os.makedirs(sock_dir, mode=0o700)
+    ch = LocalChannel("mnt1", "slave", sock_dir)
+    tool = so.socket(so.AF_UNIX, so.SOCK_DGRAM)
+    tool_path = os.path.join(sock_dir, ".tool-1-abcd.sock")
+    tool.bind(tool_path)
+    tool.settimeout(2.0)
+    try:
+        host_view = os.path.join("/host/only/path/teleop-estop-0", os.path.basename(tool_path))
+        assert not os.path.exists(host_view)
+        assert ch.reply(host_view, b"ack") is True
+        assert tool.recv(64) == b"ack"
+        # a name that is not in this directory is not invented: the reply fails and is counted
+        assert ch.reply("/host/only/path/.tool-2-ffff.sock", b"ack") is False and ch.send_errors == 1
+    finally:
+        tool.close()
+        ch.close()
