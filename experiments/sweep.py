@@ -691,7 +691,10 @@ def _why_not_stable(r: dict, units: dict) -> str:
     if r.get("bounded") is False:
         parts.append("a signal is not finite or leaves its bound")
     if r.get("hold_limit_cycle"):
-        parts.append(f"contact limit cycle in the hold ({r.get('contact_reentries_in_hold')} re-entries)")
+        n = r.get("contact_reentries_in_hold")
+        parts.append("contact limit cycle in the hold ("
+                     + (f"{n} re-entries)" if isinstance(n, int) and n > 2 else
+                        "contact force peak-to-peak >= 50 % of its mean)"))
     i = r.get("oscillation_signal")
     if r.get("oscillating") and isinstance(i, int) and 0 <= i < len(SIGNALS):
         sig = SIGNALS[i]
