@@ -243,6 +243,9 @@ def _garbage_main(argv: list[str]) -> int:
     ap.add_argument("--rate-hz", type=float, default=1000.0)
     ap.add_argument("--duration-s", type=float, default=3.0)
     ap.add_argument("--seed", type=int, default=7)
+    ap.add_argument("--start-at", type=float, default=None,
+                    help="CLOCK_MONOTONIC time to start sending (launch early: a new process under load can take "
+                         "seconds to start)")
     ap.add_argument("--end-by", type=float, default=None,
                     help="CLOCK_MONOTONIC time after which nothing is sent (the victim's end of run)")
     a = ap.parse_args(argv)
@@ -266,6 +269,9 @@ def _garbage_main(argv: list[str]) -> int:
         t_wait = time.monotonic()
         matched = _wait_matched(pub, 30.0 if a.end_by is None else max(0.0, a.end_by - time.monotonic()))
         matched_after_s = time.monotonic() - t_wait
+        if a.start_at is not None:
+            while time.monotonic() < a.start_at:
+                time.sleep(min(0.01, max(0.0, a.start_at - time.monotonic())))
         t_end = time.monotonic() + a.duration_s
         if a.end_by is not None:
             t_end = min(t_end, a.end_by)

@@ -90,7 +90,8 @@ def test_garbage_on_the_slaves_input_key_is_rejected_and_the_slave_keeps_control
     by_reason, rx = ss["rejected_by_reason"], ss["receiver"]
     fc, fg = window_figures(clean["records"]), window_figures(dirty["records"])
     miss_rise_pp = 100 * (ss["deadline_miss_ratio"] - cs["deadline_miss_ratio"])
-    figures = {"garbage_sent": sent["total"], "sent_by_kind": json.dumps(sent["sent"], sort_keys=True),
+    figures = {"garbage_sent": sent["total"], "garbage_rate_hz": round(sent["total"] / G_LEN_S),
+               "sent_by_kind": json.dumps(sent["sent"], sort_keys=True),
                "rejected_by_reason": json.dumps(by_reason, sort_keys=True),
                "receiver": json.dumps({k: rx[k] for k in ("wrong_sender", "stale", "duplicate", "stale_epoch",
                                                           "epoch_changes")}),
@@ -104,10 +105,13 @@ def test_garbage_on_the_slaves_input_key_is_rejected_and_the_slave_keeps_control
         record_property(k, v)
     print("measured: " + ", ".join(f"{k}={v}" for k, v in figures.items()))
 
-    # the publisher saw the slave's subscriber, ran at ~1 kHz for 5 s and had the real stream to replay
+    # the publisher saw the slave's subscriber and sent for 5 s, asking for 1 kHz. Its BLOCK publisher (so that
+    # every frame counted reaches the victim) slows down when the victim's Zenoh receive thread is starved: on a
+    # loaded 2-core host beside two 10 kHz loops it reached 300-900 Hz; at least 200 Hz (100 frames of each
+    # kind) keeps every ratio below meaningful. The achieved rate is in the figures.
     assert sent["matched"], sent
-    assert sent["total"] >= 0.6 * G_RATE_HZ * G_LEN_S, sent
-    assert sent["sent"]["old_session"] >= 0.6 * G_RATE_HZ * G_LEN_S / len(sent["sent"]), sent
+    assert sent["total"] >= 0.2 * G_RATE_HZ * G_LEN_S, sent
+    assert sent["sent"]["old_session"] >= 0.2 * G_RATE_HZ * G_LEN_S / len(sent["sent"]), sent
     # every kind was rejected and counted by its reason (1 % inline loss and Zenoh's DROP lose a few)
     n = sent["sent"]
     for reason, kinds in (("schema_version", ["wrong_version"]), ("non_finite", ["nan"]),

@@ -164,12 +164,13 @@ def test_garbage_on_the_masters_key_is_rejected_and_counted(procs, tmp_path, rec
     session = _session()
     s, m, ep, start_at = _start_pair(procs, tmp_path, session, duration_s=duration)
     key = f"teleop/{session}/master/state"
-    time.sleep(max(0.0, start_at + g_from - 0.5 - time.monotonic()))     # the publisher connects for 0.5 s
+    # launched with the sides (a new process beside two running 10 kHz loops took over 7 s to start on a loaded
+    # host: it never sent), sending from g_from into the run
     g_out = tmp_path / "garbage"
     g_out.mkdir()
     g = procs.start([sys.executable, str(Path(ph.__file__)), "garbage", "--connect", ep, "--key", key,
-                     "--rate-hz", "1000", "--duration-s", str(g_len), "--end-by", repr(start_at + duration - 1.0)],
-                    log=g_out / "process.log")
+                     "--rate-hz", "1000", "--duration-s", str(g_len), "--start-at", repr(start_at + g_from),
+                     "--end-by", repr(start_at + duration - 1.0)], log=g_out / "process.log")
     assert ph.Procs.wait(g, g_len + 30) == 0, ph.log_text(g_out)
     _check_exit(s, tmp_path / "slave", duration + 40)
     _check_exit(m, tmp_path / "master", 20)
