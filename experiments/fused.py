@@ -43,9 +43,9 @@ from common.plants import S_V, S_X, plant_contact_force
 from common.smc import HC_MODE
 from link import kernels as K
 from link.scenario import task_law
-from master.side import (MP_O_HAND, MP_O_HAND_N, MP_OS_PLANT, MS_F_HAT, MS_SEQ, MS_U, MS_X_MEAS, MasterSide,
+from master.side import (MP_O_HAND, MP_O_HAND_N, MP_OS_PLANT, MS_F_HAT, MS_U, MS_X_MEAS, MasterSide,
                          master_hold_kernel, master_step_kernel)
-from slave.side import (SP_O_WALL, SP_O_WALL_N, SP_OS_LAW, SP_OS_PLANT, SS_F_HAT, SS_SEQ, SS_U, SS_X_MEAS, SlaveSide,
+from slave.side import (SP_O_WALL, SP_O_WALL_N, SP_OS_LAW, SP_OS_PLANT, SS_F_HAT, SS_U, SS_X_MEAS, SlaveSide,
                         slave_hold_kernel, slave_refill_noise_kernel, slave_step_kernel)
 
 #: the records, in run_nodes' order (rows of the kernel's record array)
@@ -65,99 +65,6 @@ _EMPTY = np.zeros(0, np.uint8)
 
 
 @kernel
-def _node_tick(j, phase, k, now, dt, ni, nf, qi, qf, P, S, miss, exch, latch, alpha, own_x_slot, plant_o,
-               hk, hb, traj, cp, mode_off, rng_sg, rng_lc, ibuf, ilen, icount, obuf, olen, r_i, r_f, rec):
-    """One node's tick (``j`` 0: master, 1: slave) from ``phase``; returns a DONE / PY_* code."""
-    slave = j == 1
-    t = k * dt
-    ps = S[plant_o:]
-    if phase == PH_START:
-        # true signals at the start of the tick
-        if slave:
-            rec[R_XS, k] = ps[S_X]
-            xw, vw = trajectory_eval(traj, t)
-            rec[R_FS, k] = plant_contact_force(cp, ps, xw, vw, 0.0, 0.0)
-        else:
-            rec[R_XM, k] = ps[S_X]
-            xh, vh = trajectory_eval(traj, t)
-            rec[R_FM, k] = -(hk * (xh - ps[S_X]) + hb * (vh - ps[S_V]))
-        if miss:
-            ev = K.node_timing(ni, nf, k, True)
-            if ev != 0:
-                r_i[j, 0] = ev
-                return PY_HOLD_EVENTS
-            phase = PH_AFTER_TIMING
-        else:
-            n_in = icount[j]
-            cap = ni[K.N_CAP]
-            if n_in > cap:
-                return PY_GROW_INBOX
-            base = 2 * cap
-            for i in range(n_in):
-                if K.wire_decode(ibuf[j, i, :ilen[j, i]], ni[K.N_EXPECT], qi[base + i, K.H_PAY:],
-                                 qf[base + i]) != K.P_OK:
-                    return BAD_FRAME
-            r = K.node_read(ni, nf, qi, qf, _EMPTY, n_in, k, now, latch[j] != 0, False, S[own_x_slot], alpha)
-            if r[0] < 0:
-                r_i[j, 0] = r[0]
-                return PY_READ
-            icount[j] = 0                              # drained
-            r_i[j, 0], r_i[j, 1], r_i[j, 2], r_i[j, 3] = r[0], r[1], r[2], r[5]
-            r_f[j, 0], r_f[j, 1] = r[3], r[4]
-            if r[0] & (K.EV_NEED_ESTOP | _EV_PYTHON):
-                return PY_EVENTS
-            phase = PH_AFTER_READ
-    if phase == PH_AFTER_TIMING:
-        brake = ni[K.N_OVERLOAD] != 0 and ni[K.N_BRAKE] != 0
-        if slave:
-            slave_hold_kernel(P, S, k, brake)
-        else:
-            master_hold_kernel(P, S, k, brake)
-        olen[j] = 0
-    else:
-        ev = r_i[j, 0]
-        if ev & K.EV_BRAKE:
-            if slave:
-                slave_hold_kernel(P, S, k, True)
-            else:
-                master_hold_kernel(P, S, k, True)
-            x_out = S[SS_X_MEAS] if slave else S[MS_X_MEAS]
-            f_out = S[SS_F_HAT] if slave else S[MS_F_HAT]
-            mode = 3
-        else:
-            has = (ev & K.EV_PEER_NONE) == 0
-            pos = r_f[j, 0] if has else 0.0
-            force = r_f[j, 1] if has else 0.0
-            age = k - r_i[j, 2] if has else 0
-            if slave:
-                slave_refill_noise_kernel(P, S, rng_sg, rng_lc)
-                x_out, f_out, mode = slave_step_kernel(P, S, k, pos, force, age, has)
-            else:
-                x_out, f_out, mode = master_step_kernel(P, S, k, pos, force, age, has)
-        if k % exch == 0:
-            olen[j] = K.node_write(ni, nf, obuf[j], k, now, x_out, 0.0, f_out, mode)
-        else:
-            olen[j] = 0
-    # the records after the step
-    safe = ni[K.N_SAFE] != 0
-    age_rec = float(k - ni[K.N_ARR]) if ni[K.N_HAS_ARR] != 0 else -1.0
-    if slave:
-        rec[R_US, k] = S[SS_U]
-        rec[R_OS, k] = 1.0 if ni[K.N_OVERLOAD] != 0 else 0.0
-        rec[R_MODE, k] = 3.0 if safe else (float(int(S[mode_off])) if mode_off >= 0 else 0.0)
-        rec[R_SS, k] = 1.0 if safe else 0.0
-        rec[R_AS, k] = age_rec
-        rec[R_PXS, k], rec[R_PFS, k] = nf[K.F_USED_POS], nf[K.F_USED_F]
-    else:
-        rec[R_UM, k] = S[MS_U]
-        rec[R_OM, k] = 1.0 if ni[K.N_OVERLOAD] != 0 else 0.0
-        rec[R_SM, k] = 1.0 if safe else 0.0
-        rec[R_AM, k] = age_rec
-        rec[R_PXM, k], rec[R_PFM, k] = nf[K.F_USED_POS], nf[K.F_USED_F]
-    return DONE
-
-
-@kernel
 def _fused(k0, j0, phase0, k_end, up, now0, dt, latch,
            ni_m, nf_m, qi_m, qf_m, P_m, S_m, miss_m, exch_m, plant_m, hk, hb, hand,
            ni_s, nf_s, qi_s, qf_s, P_s, S_s, miss_s, exch_s, plant_s, alpha_s, wall, cp_s, mode_off, rng_sg, rng_lc,
@@ -173,16 +80,105 @@ def _fused(k0, j0, phase0, k_end, up, now0, dt, latch,
             rec[R_T, k] = k * dt
         while j < 2:
             if up[j] != 0:
-                if j == 0:
-                    code = _node_tick(0, phase, k, now, dt, ni_m, nf_m, qi_m, qf_m, P_m, S_m, miss_m[k], exch_m,
-                                      latch, 1.0, MS_X_MEAS, plant_m, hk, hb, hand, cp_s, -1, rng_sg, rng_lc,
-                                      ibuf, ilen, icount, obuf, olen, r_i, r_f, rec)
+                slave = j == 1
+                ni = ni_s if slave else ni_m
+                nf = nf_s if slave else nf_m
+                qi = qi_s if slave else qi_m
+                qf = qf_s if slave else qf_m
+                P = P_s if slave else P_m
+                S = S_s if slave else S_m
+                miss = miss_s[k] if slave else miss_m[k]
+                exch = exch_s if slave else exch_m
+                alpha = alpha_s if slave else 1.0
+                own_x_slot = SS_X_MEAS if slave else MS_X_MEAS
+                plant_o = plant_s if slave else plant_m
+                traj = wall if slave else hand
+                cp = cp_s
+                t = k * dt
+                ps = S[plant_o:]
+                if phase == PH_START:
+                    # true signals at the start of the tick
+                    if slave:
+                        rec[R_XS, k] = ps[S_X]
+                        xw, vw = trajectory_eval(traj, t)
+                        rec[R_FS, k] = plant_contact_force(cp, ps, xw, vw, 0.0, 0.0)
+                    else:
+                        rec[R_XM, k] = ps[S_X]
+                        xh, vh = trajectory_eval(traj, t)
+                        rec[R_FM, k] = -(hk * (xh - ps[S_X]) + hb * (vh - ps[S_V]))
+                    if miss:
+                        ev = K.node_timing(ni, nf, k, True)
+                        if ev != 0:
+                            r_i[j, 0] = ev
+                            return PY_HOLD_EVENTS, k, j
+                        phase = PH_AFTER_TIMING
+                    else:
+                        n_in = icount[j]
+                        cap = ni[K.N_CAP]
+                        if n_in > cap:
+                            return PY_GROW_INBOX, k, j
+                        base = 2 * cap
+                        for i in range(n_in):
+                            if K.wire_decode(ibuf[j, i, :ilen[j, i]], ni[K.N_EXPECT], qi[base + i, K.H_PAY:],
+                                             qf[base + i]) != K.P_OK:
+                                return BAD_FRAME, k, j
+                        r = K.node_read(ni, nf, qi, qf, _EMPTY, n_in, k, now, latch[j] != 0, False, S[own_x_slot], alpha)
+                        if r[0] < 0:
+                            r_i[j, 0] = r[0]
+                            return PY_READ, k, j
+                        icount[j] = 0                              # drained
+                        r_i[j, 0], r_i[j, 1], r_i[j, 2], r_i[j, 3] = r[0], r[1], r[2], r[5]
+                        r_f[j, 0], r_f[j, 1] = r[3], r[4]
+                        if r[0] & (K.EV_NEED_ESTOP | _EV_PYTHON):
+                            return PY_EVENTS, k, j
+                        phase = PH_AFTER_READ
+                if phase == PH_AFTER_TIMING:
+                    brake = ni[K.N_OVERLOAD] != 0 and ni[K.N_BRAKE] != 0
+                    if slave:
+                        slave_hold_kernel(P, S, k, brake)
+                    else:
+                        master_hold_kernel(P, S, k, brake)
+                    olen[j] = 0
                 else:
-                    code = _node_tick(1, phase, k, now, dt, ni_s, nf_s, qi_s, qf_s, P_s, S_s, miss_s[k], exch_s,
-                                      latch, alpha_s, SS_X_MEAS, plant_s, 0.0, 0.0, wall, cp_s, mode_off, rng_sg,
-                                      rng_lc, ibuf, ilen, icount, obuf, olen, r_i, r_f, rec)
-                if code != DONE:
-                    return code, k, j
+                    ev = r_i[j, 0]
+                    if ev & K.EV_BRAKE:
+                        if slave:
+                            slave_hold_kernel(P, S, k, True)
+                        else:
+                            master_hold_kernel(P, S, k, True)
+                        x_out = S[SS_X_MEAS] if slave else S[MS_X_MEAS]
+                        f_out = S[SS_F_HAT] if slave else S[MS_F_HAT]
+                        mode = 3
+                    else:
+                        has = (ev & K.EV_PEER_NONE) == 0
+                        pos = r_f[j, 0] if has else 0.0
+                        force = r_f[j, 1] if has else 0.0
+                        age = k - r_i[j, 2] if has else 0
+                        if slave:
+                            slave_refill_noise_kernel(P, S, rng_sg, rng_lc)
+                            x_out, f_out, mode = slave_step_kernel(P, S, k, pos, force, age, has)
+                        else:
+                            x_out, f_out, mode = master_step_kernel(P, S, k, pos, force, age, has)
+                    if k % exch == 0:
+                        olen[j] = K.node_write(ni, nf, obuf[j], k, now, x_out, 0.0, f_out, mode)
+                    else:
+                        olen[j] = 0
+                # the records after the step
+                safe = ni[K.N_SAFE] != 0
+                age_rec = float(k - ni[K.N_ARR]) if ni[K.N_HAS_ARR] != 0 else -1.0
+                if slave:
+                    rec[R_US, k] = S[SS_U]
+                    rec[R_OS, k] = 1.0 if ni[K.N_OVERLOAD] != 0 else 0.0
+                    rec[R_MODE, k] = 3.0 if safe else (float(int(S[mode_off])) if mode_off >= 0 else 0.0)
+                    rec[R_SS, k] = 1.0 if safe else 0.0
+                    rec[R_AS, k] = age_rec
+                    rec[R_PXS, k], rec[R_PFS, k] = nf[K.F_USED_POS], nf[K.F_USED_F]
+                else:
+                    rec[R_UM, k] = S[MS_U]
+                    rec[R_OM, k] = 1.0 if ni[K.N_OVERLOAD] != 0 else 0.0
+                    rec[R_SM, k] = 1.0 if safe else 0.0
+                    rec[R_AM, k] = age_rec
+                    rec[R_PXM, k], rec[R_PFM, k] = nf[K.F_USED_POS], nf[K.F_USED_F]
             phase = PH_START
             j += 1
         j = 0
