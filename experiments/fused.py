@@ -28,6 +28,15 @@ only on rare ticks:
 
 Not supported: a frame the compiled decoder does not take (never produced by ``node_write``; raises
 RuntimeError), a node with an estop channel (``run_nodes`` has none).
+
+Speed (``python -m bench.fused``, 10 s runs, 2-core machine, warm cache, best of 3): the compiled loop takes
+1.6-1.8 us per tick for both nodes (56-62x real time; the whole call with building the nodes 2.0-2.1 us, 47-50x)
+against ``run_nodes``' 22-23 us (4.4x); the fused kernel compiles cold in ~16-27 s on top of the stack's ~60-70 s.
+Issue 10's 200x (0.5 us per tick) is not reached by driving the existing kernels: the two side kernels alone
+take ~0.36-0.44 us per tick (``bench.core``), ``node_read`` ~0.2 us per node even without a frame,
+``node_write`` and ``wire_decode`` ~0.1 us each per frame, and a perf profile of this loop puts ~40 % of its
+compiled time in numba's ``NRT_incref`` / ``NRT_decref`` (the array views and array arguments of the
+non-inlined kernel calls, mostly inside ``link.kernels`` and the sides).
 """
 
 from __future__ import annotations
