@@ -40,6 +40,8 @@ def warm(stream=sys.stderr, quiet: bool = False) -> float:
     n = int(round(sc.duration_s / sc.dt_s))
     lockstep.run_nodes(sc, miss_master=lockstep.miss_pattern(n, 0.3, (1, 3), seed=1),
                        miss_slave=lockstep.miss_pattern(n, 0.3, (1, 3), seed=2))
+    from experiments.fused import run_nodes_fused      # the fused lockstep driver (one compiled loop)
+    run_nodes_fused(sc)
     dt = time.monotonic() - t0
     if True:        # the one line even with --quiet: how long the compile (or the cache load) took
         what = "ran uncompiled (NUMBA_DISABLE_JIT=1)" if JIT_DISABLED else "compiled simulation core ready"
