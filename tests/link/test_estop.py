@@ -896,7 +896,13 @@ def test_the_stop_file_stops_both_real_processes_and_clear_releases_them(tmp_pat
                                                           ("stop", "file"), ("clear", "command")], ev
         assert summ["estop"]["stop_file"]["present_at_start"]
         first = summ.get("start", {}).get("first_tick") or 0
-        assert ev[0]["tick"] <= first + 20                  # stopped from its first poll
+        # stopped from its first poll: within 20 ticks the loop ran (its first ticks after start-up are often
+        # overruns, integrated as held ticks without a poll: 65 of the first 73 measured), and never out of its
+        # safe state before
+        rec0 = ph.read_records(tmp_path / role)
+        upto = (rec0["tick"] >= first) & (rec0["tick"] <= ev[0]["tick"])
+        assert (rec0["timing/held"][upto] == 0).sum() <= 20 + 1, (ev[0], first)
+        assert rec0["link/safe"][upto].min() == 1.0, "the side left its safe state before the stop file latched"
         period_ns = int(round(DT * 1e9))
         start_s = -(-int(start_at * 1e9) // period_ns) * period_ns * 1e-9 + (0.5 * DT if role == "slave" else 0.0)
         applied[role] = (start_s + ev[2]["tick"] * DT - t_file) * 1e3
