@@ -765,17 +765,7 @@ def test_the_stop_file_check_is_cheap_and_every_fourth_poll(sock_dir):
 
 
 # ---------------------------------------------------------------------------------------- real processes
-def _uses_local_path() -> bool:
-    """link/process.py builds the side's Estop with open_side_estop (its local socket, its acknowledgements)."""
-    return "open_side_estop(" in (ph.ROOT / "link" / "process.py").read_text()
-
-
-NOT_WIRED = ("link/process.py does not build the side's Estop with link.estop.open_side_estop yet (no local stop "
-             "socket, no acknowledgements)")
-
-
 @pytest.mark.slow
-@pytest.mark.skipif(not _uses_local_path(), reason=NOT_WIRED)
 def test_teleop_estop_stops_and_clears_both_real_processes(tmp_path):
     env = ph.child_env(tmp_path)
     procs = ph.Procs(env)
@@ -835,7 +825,6 @@ def test_teleop_estop_stops_and_clears_both_real_processes(tmp_path):
 
 
 @pytest.mark.slow
-@pytest.mark.skipif(not _uses_local_path(), reason=NOT_WIRED)
 def test_the_stop_file_stops_both_real_processes_and_clear_releases_them(tmp_path):
     """Real sides: a stop file left there before they start makes both start stopped (said in each log);
     'teleop estop --clear' removes it and releases them; ': > FILE' typed into an already running bash then
@@ -946,7 +935,6 @@ def _applied_ms(summary, role, event_id, t_spawn, start_at):
 
 @pytest.mark.slow
 @pytest.mark.skipif(os.geteuid() != 0, reason="the loops need SCHED_FIFO and the tool FIFO 90: root")
-@pytest.mark.skipif(not _uses_local_path(), reason=NOT_WIRED)
 @pytest.mark.parametrize("load_harness", [{"factor": 3, "duration_s": 110}], indirect=True)
 def test_stop_under_load_is_applied_by_both_sides_fast_and_the_zenoh_path_is_not(tmp_path, load_harness):
     """Issue 9 with generous bounds: loops at FIFO 80 pinned one per CPU, the load harness at 3x. The tool
