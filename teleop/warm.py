@@ -43,9 +43,9 @@ def warm(stream=sys.stderr, quiet: bool = False) -> float:
     from experiments.fused import run_nodes_fused      # the fused lockstep driver (one compiled loop)
     run_nodes_fused(sc)
     dt = time.monotonic() - t0
-    if True:        # the one line even with --quiet: how long the compile (or the cache load) took
-        what = "ran uncompiled (NUMBA_DISABLE_JIT=1)" if JIT_DISABLED else "compiled simulation core ready"
-        print(f"teleop: {what} in {dt:.1f} s", file=stream, flush=True)
+    # the one line even with --quiet: how long the compile (or the cache load) took
+    what = "ran uncompiled (NUMBA_DISABLE_JIT=1)" if JIT_DISABLED else "compiled simulation core ready"
+    print(f"teleop: {what} in {dt:.1f} s", file=stream, flush=True)
     return dt
 
 
