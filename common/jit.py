@@ -7,8 +7,15 @@ read as its equation) runs in tens to hundreds of nanoseconds.
 
 Settings, and why:
 
-* ``cache=True``: compiled code is written next to the sources (``__pycache__``) or to ``$NUMBA_CACHE_DIR``,
-  so only the first run on a fresh checkout compiles; later imports load it in well under a second.
+* ``cache=True``: compiled code is written to ``.numba-cache/<digest>/`` at the repository's root (or to
+  ``$NUMBA_CACHE_DIR/teleop-<digest>/``), so only the first run of a given source tree compiles; later imports
+  load it in well under a second. ``<digest>`` is a hash of every source file that defines or calls kernels
+  (:func:`sources_digest`). Why not numba's own invalidation: numba keys a function's cache entry on its own
+  file's time stamp only, so a kernel that calls a kernel of another file (the fused driver calls the sides'
+  steps, the node calls the link model's) kept running the callee's *old* code after the callee's file changed
+  (seen: a replay of a changed slave law gave the old law's figures, bit for bit, until the cache was cleared).
+  A changed source tree therefore compiles afresh (tens of seconds to minutes on 2 cores; ``make warm``) and
+  never runs stale code; the newest few trees' caches are kept, older ones removed.
 * ``fastmath=False`` and numpy's error model: the same IEEE operations in the same order as the Python
   reading, so the compiled and uncompiled runs agree bit for bit (tests compare them).
 * ``nogil=True``: a kernel never holds the GIL, so Zenoh's and telemetry's threads run beside a loop.
@@ -24,16 +31,63 @@ start time, never inside their loop.
 
 from __future__ import annotations
 
+import hashlib
 import os
+import shutil
 import sys
 import time
+from pathlib import Path
 
 import numba
 
-__all__ = ["JIT_DISABLED", "kernel", "announce"]
+__all__ = ["JIT_DISABLED", "CACHE_DIR", "kernel", "announce", "sources_digest"]
 
 #: True when ``NUMBA_DISABLE_JIT=1``: kernels run as plain Python
 JIT_DISABLED = bool(int(os.environ.get("NUMBA_DISABLE_JIT", "0") or "0"))
+
+_ROOT = Path(__file__).resolve().parent.parent
+#: the packages whose modules may define or call kernels (a module that does imports this one)
+_PACKAGES = ("common", "link", "master", "slave", "experiments", "teleop", "bench")
+_KEEP_TREES = 3
+
+
+def sources_digest(root: Path = _ROOT) -> str:
+    """A hash of every module under the project's packages that mentions this module (defines or calls
+    kernels), with the numba and Python versions: the key of the compiled-code cache (module docstring)."""
+    h = hashlib.sha256(f"numba {numba.__version__} python {sys.version_info[:3]}".encode())
+    for pkg in _PACKAGES:
+        for path in sorted((root / pkg).rglob("*.py")):
+            text = path.read_bytes()
+            if b"common.jit" in text or b"@kernel" in text:
+                h.update(str(path.relative_to(root)).encode() + b"\0" + text + b"\0")
+    return h.hexdigest()[:16]
+
+
+def _cache_dir() -> Path:
+    digest = sources_digest()
+    user = os.environ.get("NUMBA_CACHE_DIR", "").strip()
+    base = Path(user) if user else _ROOT / ".numba-cache"
+    name = ("teleop-" if user else "") + digest
+    if base.name == name:        # a child process handed this process's own setting
+        return base
+    here = base / name
+    if not here.is_dir():
+        try:
+            here.mkdir(parents=True, exist_ok=True)
+            # keep the newest few source trees' caches (switching branches back and forth), drop the rest
+            olds = sorted((d for d in base.iterdir() if d.is_dir() and d != here
+                           and (d.name.startswith("teleop-") or not user)),
+                          key=lambda d: d.stat().st_mtime, reverse=True)
+            for d in olds[_KEEP_TREES - 1:]:
+                shutil.rmtree(d, ignore_errors=True)
+        except OSError:
+            pass         # a read-only tree: numba then falls back to its own locators, and says so
+    return here
+
+
+#: where compiled code is cached for this source tree
+CACHE_DIR = _cache_dir()
+numba.config.CACHE_DIR = str(CACHE_DIR)
 
 _OPTIONS = dict(cache=True, nogil=True, fastmath=False, error_model="numpy")
 _announced = False
