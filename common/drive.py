@@ -9,7 +9,17 @@ loop unstable, and each late step then commands the opposite saturation, which i
 amplifiers guard against exactly this with a command watchdog: a command not refreshed within a set time
 disables the output stage, usually with dynamic braking. So does this drive:
 
-* ``command_timeout_ms``: how long a command may be held (the loop missed its update) before the drive acts;
+* ``command_timeout_ms``: how long a command may be held (the loop missed its update) before the drive acts.
+  Default 5 ms, the node's ``overload_max_gap_ms``: a stall the node does not treat as an overload is ridden
+  through on the held command, as any sample-and-hold output does, and a longer one brakes while the node's
+  overload supervisor stops the law (it restarts afresh, with the peer ramped back in, once the loop keeps
+  time). It was 1 ms, and that gap between the two was the hazard issue 9's campaign found at 3x load: a 2-4
+  ms stall while the reflex held the wall at 1.0x its limit made the drive brake, the wall pushed the
+  unpowered slave back, and the law, resuming, drove it into the wall again at 1.12-1.48x (9 of 16 runs;
+  the runs' recorded missed ticks replayed in lockstep reproduce each peak to 4 digits, and with 5 ms
+  every replay peaks at 1.000x: ``tests/link/test_overload.py``). A shorter timeout is accepted; then
+  the side's law restarts from what the drive applied whenever the watchdog acted
+  (:func:`slave.side.slave_restart_law_k`);
 * ``on_timeout``:
   - ``"brake"`` (default): dynamic braking. For the RE-40 the winding is shorted through
     ``brake_resistance_ohm``: the back-EMF drives the current ``i = -K_t v / R`` (``K_t`` = the back-EMF
@@ -44,9 +54,10 @@ ON_TIMEOUT = ("brake", "coast", "hold")
 class DriveParams(Params):
     """A side's servo amplifier: its command watchdog and what it does when it fires (module docstring)."""
 
-    command_timeout_ms: float = param(1.0, unit="ms",
+    command_timeout_ms: float = param(5.0, unit="ms",
                                       help="a command held longer than this (the loop missed its updates) "
-                                           "makes the drive act per on_timeout",
+                                           "makes the drive act per on_timeout (default: the node's "
+                                           "overload_max_gap_ms, see common/drive.py)",
                                       min=0.0, min_exclusive=True)
     on_timeout: str = param("brake", choices=ON_TIMEOUT,
                             help="brake: dynamic braking (RE-40) / 0 V (PEA); coast: output off; hold: keep "
@@ -104,6 +115,13 @@ def drive_brake(p, s, velocity):
     if u != held:
         s[DR_ACTED] += 1.0
     return u
+
+
+@kernel
+def drive_acted_k(p, s):
+    """Whether the watchdog has replaced the held command on the ticks since the law's last step (it braked or
+    coasted; never with ``on_timeout = "hold"``)."""
+    return s[DR_STALE] > p[DR_TIMEOUT] and int(p[DR_ON_TIMEOUT]) != ON_HOLD
 
 
 @kernel
@@ -171,7 +189,7 @@ class Drive:
     stale_ticks = _field(DR_STALE, int)
     timeouts = _field(DR_TIMEOUTS, int)          # times the command watchdog fired
     acted_ticks = _field(DR_ACTED, int)          # held ticks on which the drive braked or coasted instead of holding
-    restarts = _field(DR_RESTARTS, int)          # law restarts after an overload safe state
+    restarts = _field(DR_RESTARTS, int)          # law restarts: after an overload safe state or a watchdog action
 
     @property
     def last_step_tick(self) -> int | None:

@@ -40,8 +40,8 @@ bit for bit (issue 10: "to 1e-9 relative, or bit for bit"). The cases (:data:`CA
     the demo scenario (:data:`PUSH`, architecture b, timing guards on) with injected missed ticks, handled as
     ``tests/link/test_overload.py`` does (:func:`experiments.lockstep.miss_pattern`; a missed tick moves the
     plant with the held input): 5 % of ticks in runs of 1-8 on each side (seed 1 slave, 101 master), a 1.5 ms
-    overrun of the master at 0.3 s (past its drive's 1 ms command timeout: the drive brakes, the supervisor
-    tolerates one) and a 20 ms overrun of the slave at 0.7 s in contact, in force mode (the overload
+    overrun of the master at 0.3 s (past its drive's command timeout, set to 1 ms here (the default is 5 ms):
+    the drive brakes, the law restarts from the braked input, the supervisor tolerates one) and a 20 ms overrun of the slave at 0.7 s in contact, in force mode (the overload
     supervisor enters its safe state after 5 ms, brakes, and restarts the law after 300 ms of kept time, at
     1.12 s; the peer ramps back in). 1.25 s.
 
@@ -193,7 +193,11 @@ def miss_b_patterns(n: int) -> tuple[np.ndarray, np.ndarray]:
 
 
 def case_miss_b() -> dict[str, np.ndarray]:
-    sc = demo_scenario("b", duration_s=MISS_RUN_S)
+    from common.config import apply_overrides
+    # the master's drive keeps the 1 ms watchdog this case was recorded with (the default became 5 ms, the
+    # node's overload gap: issue 9), so its 1.5 ms overrun still makes the drive brake and the law restart
+    # from the braked input (slave.side.slave_restart_law_k, master.side.master_restart_law_k)
+    sc = apply_overrides(demo_scenario("b", duration_s=MISS_RUN_S), ["master.drive.command_timeout_ms=1"])
     miss_m, miss_s = miss_b_patterns(int(round(sc.duration_s / sc.dt_s)))
     return _nodes(sc, miss_master=miss_m, miss_slave=miss_s)
 

@@ -90,9 +90,9 @@ class NodeParams(Params):
     overload_enter_fraction: float = param(0.3, unit="", help="missed ticks in the window above which the "
                                                               "side enters its overload safe state (the drive "
                                                               "brakes, no law runs)", min=0.0, max=1.0)
-    # measured in lockstep (demo scenario, b): the laws hold the force limit (1.00x) with 10-30 % of ticks missed
-    # in runs up to 1 ms (the drive's command timeout), and exceed it (1.25-2.06x) when runs of 2-5 ms come
-    # every few tens of ms; an isolated longer overrun is survivable only while it is short
+    # measured in lockstep (demo scenario, b, the fused driver, the drive holding a stale command up to its 5 ms
+    # timeout): random runs of 1-5 ms missed ticks at 2-10 % of all ticks peaked at 1.000-1.027x the force
+    # limit; at 20 % the supervisor held the slave in its overload safe state 90-98 % of the run
     overload_max_gap_ms: float = param(5.0, unit="ms", help="a single overrun longer than this enters the "
                                                             "overload safe state", min=0.0, min_exclusive=True)
     overload_max_timeouts: int = param(2, unit="", help="more overruns than this longer than the drive's "

@@ -24,7 +24,8 @@ import math
 import numpy as np
 
 from common.bilateral import MasterForceLaw, PeerSample, SideArrays, TaskLaw, master_force_step, task_step
-from common.drive import DR_P_SIZE, DR_S_SIZE, DR_U_CMD, Drive, drive_brake, drive_resume, drive_stale
+from common.drive import (DR_LAST, DR_P_SIZE, DR_RESTARTS, DR_S_SIZE, DR_U_CMD, Drive, drive_acted_k,
+                          drive_brake, drive_resume, drive_stale)
 from common.environment import evaluate, pack_trajectory, trajectory_eval
 from common.jit import kernel
 from common.observers import FO_P_SIZE, FO_S_SIZE, ForceObserver, ObserverState, force_observer_step
@@ -43,6 +44,18 @@ MP_HDR = 16
 #: request of :meth:`MasterSide.restart_law` (flag, input); then the component states
 MS_U, MS_F_HAT, MS_X_MEAS, MS_SEQ, MS_RESTART, MS_RESTART_U = range(6)
 MS_HDR = 8
+
+
+@kernel
+def master_restart_law_k(P, S):
+    """:meth:`MasterSide.restart_law` in the step (see :func:`slave.side.slave_restart_law_k`): the law's state
+    afresh, its first step from the input the drive applied, over one tick."""
+    so = int(P[MP_OS_LAW])
+    S[so:so + int(P[MP_OS_LAW_N])] = 0.0
+    S[MS_RESTART], S[MS_RESTART_U] = 1.0, S[MS_U]
+    od = int(P[MP_OS_DRIVE])
+    S[od + DR_RESTARTS] += 1.0
+    S[od + DR_LAST] = -1.0
 
 
 @kernel
@@ -65,7 +78,10 @@ def master_step_kernel(P, S, tick, peer_position, peer_force, peer_age_ticks, ha
     # read: the encoder, and the observer (3.34)-(3.35) with the current applied over the last tick
     x_meas = encoder_count_read(P[MP_ENC_RES], P[MP_ENC_PHASE], plant_s[S_X])
     f_hat = force_observer_step(obs_p, obs_s, x_meas, S[MS_U])
-    # update: ticks since the law's last step, and the input it resumes from (its own unless restarted)
+    # update: ticks since the law's last step, and the input it resumes from (its own unless restarted: after
+    # the overload safe state, or when the drive's watchdog acted on the ticks the loop missed)
+    if drive_acted_k(P[int(P[MP_O_DRIVE]):], drive_s) and S[MS_RESTART] == 0.0:
+        master_restart_law_k(P, S)
     n = drive_resume(drive_s, tick)
     has_u_prev = S[MS_RESTART] != 0.0
     u_prev = S[MS_RESTART_U]
@@ -196,10 +212,7 @@ class MasterSide:
     def restart_law(self) -> None:
         """After the overload safe state: the law's next step starts from a fresh state and the input the
         drive applied (bumpless: no stale accumulated command, no old sliding variable)."""
-        self.law_state = self.law.new_state(s=self._law_s)
-        self.S[MS_RESTART], self.S[MS_RESTART_U] = 1.0, self.S[MS_U]
-        self.drive.restarts += 1
-        self.drive.last_step_tick = None     # a fresh law: its first step spans one tick, not the safe state
+        master_restart_law_k(self.P, self.S)
 
     def step(self, tick: int, peer: PeerSample | None) -> PeerSample:
         if peer is None:

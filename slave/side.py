@@ -56,7 +56,8 @@ import numpy as np
 
 from common.bilateral import (PeerSample, SideArrays, SlaveHybridLaw, SlavePositionLaw, TaskLaw, slave_hybrid_step,
                               slave_position_step, task_step)
-from common.drive import DR_P_SIZE, DR_S_SIZE, DR_U_CMD, Drive, drive_brake, drive_resume, drive_stale
+from common.drive import (DR_LAST, DR_P_SIZE, DR_RESTARTS, DR_S_SIZE, DR_U_CMD, Drive, drive_acted_k,
+                          drive_brake, drive_resume, drive_stale)
 from common.environment import evaluate, pack_trajectory, trajectory_eval
 from common.jit import kernel
 from common.observers import (FO_P_SIZE, FO_S_SIZE, SO_P_SIZE, SO_S_SIZE, ForceObserver, ObserverState,
@@ -175,6 +176,27 @@ def _apply(P, S, u, xw, vw):
 
 
 @kernel
+def slave_restart_law_k(P, S):
+    """:meth:`SlaveSide.restart_law` in the step: the law's state afresh (a new law's state is all zeros), its
+    first step from the input the drive really applied and over one tick, the limited reference from where
+    the slave is, at rest.
+
+    Called by the step itself when the drive's command watchdog acted (braked or coasted) on the ticks the loop
+    missed: the law's memory (its last command, sliding variables, filtered derivatives, the reflex's
+    estimators) describes a plant input the motor no longer has. Resuming from it (the behaviour before) sent
+    the law's old contact current into a slave the brake had just let the wall push back: a 3 ms stall while
+    holding the wall at 1.0x its force limit rebounded to 1.12-1.48x (issue 9's campaign, 9 of 16 runs,
+    reproduced bit for bit by replaying the runs' recorded missed ticks in lockstep; ``tests/link/test_overload.py``)."""
+    so = int(P[SP_OS_LAW])
+    S[so:so + int(P[SP_OS_LAW_N])] = 0.0
+    S[SS_RESTART], S[SS_RESTART_U] = 1.0, S[SS_U]
+    od = int(P[SP_OS_DRIVE])
+    S[od + DR_RESTARTS] += 1.0
+    S[od + DR_LAST] = -1.0
+    S[SS_HAS_REF_PREV], S[SS_REF_PREV], S[SS_REF_STEP_PREV] = 0.0, 0.0, 0.0
+
+
+@kernel
 def slave_step_kernel(P, S, tick, peer_position, peer_force, peer_age_ticks, has_peer):
     """One slave tick (read -> update -> write, no I/O); returns ``(x_meas, f_hat, mode)`` (mode: the SMHC's
     ``MODE_*`` in architecture b, else 0). ``peer_*``: the newest master sample (``has_peer`` False before the
@@ -209,6 +231,8 @@ def slave_step_kernel(P, S, tick, peer_position, peer_force, peer_age_ticks, has
         v_cap, r_dot, has_v, v_hat = math.inf, 0.0, False, 0.0
     else:
         x_meas, f_hat = _sense_re40(P, S)
+        if drive_acted_k(P[int(P[SP_O_DRIVE]):], drive_s) and S[SS_RESTART] == 0.0:
+            slave_restart_law_k(P, S)     # the drive's watchdog acted while the loop was away
         has_v, v_hat = S[SS_HAS_V_HAT] != 0.0, S[SS_V_HAT]
         n = 0   # set below, after the reference (as the law's inputs are formed in this order)
         v_cap = P[SP_VCAP]
@@ -435,14 +459,11 @@ class SlaveSide:
         return self.plant.contact_force(self.state, xw, vw)
 
     def restart_law(self) -> None:
-        """After the overload safe state: the law's next step starts from a fresh state and the input the
-        drive applied (bumpless: no stale accumulated command, no old sliding variable)."""
-        self.law_state = self.law.new_state(s=self._law_s)
-        self.S[SS_RESTART], self.S[SS_RESTART_U] = 1.0, self.S[SS_U]
-        self.drive.restarts += 1
-        self.drive.last_step_tick = None     # a fresh law: its first step spans one tick, not the safe state
-        # the limited reference restarts where the slave is, at rest (not where it was when the law stopped)
-        self.ref_prev, self.ref_step_prev = None, 0.0
+        """After the overload safe state (and, from the step itself, after the drive's watchdog acted): the
+        law's next step starts from a fresh state and the input the drive applied (bumpless: no stale
+        accumulated command, no old sliding variable); the limited reference restarts where the slave is, at
+        rest (:func:`slave_restart_law_k`)."""
+        slave_restart_law_k(self.P, self.S)
 
     def refill_noise(self) -> None:
         """PEA: draw the sensors' next noise blocks when used up (before a step; every 4096 ticks)."""

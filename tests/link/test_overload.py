@@ -5,9 +5,9 @@ The mechanism, found with injected misses in lockstep (:func:`experiments.lockst
 the RE-40 slave's position loop (natural frequency ~170 rad/s) is a sampled loop; an overrun holds its last
 command, and a command held for 5-30 ms turns that loop unstable: the rotor is flung, each late step commands
 the opposite saturation, which is held again (a runaway to -10^4 rad, current saturated). The fixes: the
-drive's command watchdog (common/drive.py: brake after 1 ms of a stale command) and the node's overload
-supervisor (link/node.py: an overrun longer than 5 ms, more than two overruns past the drive's 1 ms timeout
-within 100 ms, or over 30 % of 100 ms missed, puts the side in its overload safe state: no law runs, the drive brakes; the law restarts from a fresh state once the loop keeps
+drive's command watchdog (common/drive.py: brake after 5 ms of a stale command; it was 1 ms, see below) and
+the node's overload supervisor (link/node.py: an overrun longer than 5 ms, more than two overruns past the
+drive's timeout within 100 ms, or over 30 % of 100 ms missed, puts the side in its overload safe state: no law runs, the drive brakes; the law restarts from a fresh state once the loop keeps
 time for 300 ms, and the peer ramps back in).
 """
 
@@ -23,7 +23,8 @@ import pytest
 from common.config import apply_overrides
 from common.drive import DriveParams, stale_output
 from common.smc import SMPC, SMPCParams, SMPCState, SlopeParams
-from experiments.lockstep import miss_pattern, run_nodes
+from experiments.fused import run_nodes_fused as run_nodes   # lockstep.run_nodes bit for bit (test_fused.py)
+from experiments.lockstep import miss_pattern
 from link.process import load_scenario
 from link.scenario import BilateralScenario
 from teleop.demo import default_scenario_path
@@ -62,7 +63,7 @@ def test_force_and_workspace_hold_at_any_miss_ratio(fraction, run_ticks):
     assert np.max(np.abs(rec["f_s"])) <= 1.1 * LIMIT
     lo, hi = sc.slave.workspace_min_rad, sc.slave.workspace_max_rad
     assert lo <= np.min(rec["x_s"]) and np.max(rec["x_s"]) <= hi
-    if run_ticks[1] > 10:                                 # runs past the 1 ms limit: the supervisor acted
+    if run_ticks[1] > 50:                                 # runs past the 5 ms limit: the supervisor acted
         assert np.nanmax(rec["overload_s"]) == 1.0
 
 
@@ -80,6 +81,64 @@ def test_single_long_overrun_in_contact_recovers():
     assert np.max(np.abs(rec["f_s"])) <= 1.1 * LIMIT
     late = rec["f_s"][int(7.8 / sc.dt_s):int(8.0 / sc.dt_s)]
     assert np.all(late > 0.9 * LIMIT)                   # back on the wall at the limit (hold until 8 s)
+
+
+#: the missed ticks (``timing/held``) of both sides' first 12 s in the 9 runs of issue 9's acceptance campaign
+#: (``bench/overload_campaign.py``: 3x load, a live viewer, the compiled core at commit 6aafeaf) whose slave
+#: exceeded 1.1x its force limit there (1.12-1.48x, ``peaks``), as (start tick, length) runs per side
+CAMPAIGN = Path(__file__).parent / "data" / "overload_campaign_misses.npz"
+
+
+def _campaign_replays(*sets: str) -> tuple[dict, dict]:
+    """Each recorded run's missed ticks replayed in lockstep (the fused compiled driver, which handles a
+    missed tick as the process does): the slave's peak force / limit per run, and the peak the real run had."""
+    from experiments.fused import run_nodes_fused
+    d = np.load(CAMPAIGN)
+    sc = demo(12.0, *sets)
+    n = int(round(sc.duration_s / sc.dt_s))
+    peaks = {}
+    for run in map(str, d["runs"]):
+        miss = {}
+        for side in ("slave", "master"):
+            m = np.zeros(n, bool)
+            for start, length in zip(d[f"{run}/{side}/start"], d[f"{run}/{side}/length"]):
+                m[start:start + length] = True
+            miss[side] = m
+        rec = run_nodes_fused(sc, miss_master=miss["master"], miss_slave=miss["slave"])
+        peaks[run] = float(np.nanmax(np.abs(rec["f_s"])) / LIMIT)
+    return peaks, dict(zip(map(str, d["runs"]), map(float, d["peaks"])))
+
+
+def test_campaign_stalls_with_the_old_1ms_watchdog_exceed_the_limit():
+    """The constructed failing case, from the field: with the drive's watchdog at its old 1 ms, the stalls the
+    real processes met at 3x load (a 2-4 ms overrun while the reflex holds the wall: the drive brakes, the wall
+    pushes the slave back, the law drives it in again) still take the slave past 1.1x its limit. (With the old
+    law resume as well the replays gave the real runs' peaks to 4 digits: 1.357 for 1.357, 1.317 for 1.317.)"""
+    peaks, real = _campaign_replays("slave.drive.command_timeout_ms=1", "master.drive.command_timeout_ms=1")
+    print("replayed peak / limit, 1 ms watchdog:", peaks, "real runs:", real)
+    assert sum(p > 1.1 for p in peaks.values()) >= 3, peaks
+
+
+def test_campaign_stalls_replayed_hold_the_force_limit():
+    """The same recorded stalls with the defaults (a stale command held up to 5 ms, the node's overload gap):
+    every run holds 1.1x its limit (seen: 1.000x in all 9)."""
+    peaks, real = _campaign_replays()
+    print("replayed peak / limit:", peaks, "real runs:", real)
+    assert max(peaks.values()) <= 1.1, peaks
+
+
+def test_a_short_timeout_restarts_the_law_from_what_the_drive_applied():
+    """A watchdog shorter than the node's overload gap (accepted) braking during a 3.2 ms stall at the wall:
+    the law restarts from the braked input instead of resuming its old contact current into a slave the wall
+    pushed back (that resume peaked at 1.35x; restarted: 1.05x)."""
+    from experiments.fused import run_nodes_fused
+    sc = demo(8.0, "slave.drive.command_timeout_ms=1")
+    n = int(round(sc.duration_s / sc.dt_s))
+    miss = np.zeros(n, bool)
+    miss[65000:65032] = True
+    rec = run_nodes_fused(sc, miss_slave=miss)
+    assert np.max(np.abs(rec["f_s"][65000:70000])) <= 1.1 * LIMIT
+    assert np.all(rec["f_s"][72000:78000] > 0.9 * LIMIT)          # back on the wall at the limit
 
 
 def test_stale_output_closed_form():
@@ -107,7 +166,8 @@ def test_brake_time_constant_matches_physics():
         plant.step(st, d.stale(st.v))
     tau = mp.inertia_kgm2 * 0.1 / mp.torque_constant_nm_per_a ** 2
     tau_total = 1.0 / (1.0 / tau + mp.viscous_nms_per_rad / mp.inertia_kgm2)
-    expected = 5.0 * math.exp(-(0.02 - 0.001) / tau_total)    # held for the first 1 ms (at 0 A)
+    held_s = DriveParams().command_timeout_ms * 1e-3
+    expected = 5.0 * math.exp(-(0.02 - held_s) / tau_total)   # held (at 0 A) until the watchdog fires
     assert st.v == pytest.approx(expected, rel=0.05)
 
 
