@@ -376,7 +376,8 @@ def _run(args) -> int:
                 with llock:
                     learned.offer(r, b, t_rx)
 
-    subs.append(session.declare_subscriber(f"{base}/hello-raw/*", on_hello))
+    # one exact key per role (not hello-raw/*): the secure profile's access rules grant exact keys only
+    subs.extend(session.declare_subscriber(f"{base}/hello-raw/{r}", on_hello) for r in ("master", "slave"))
     from link.handshake import alive_key, declare_alive
     alive = declare_alive(session, alive_key(args.session, "link"))
     cfg_key = f"teleop/{args.session}/link/config"
@@ -418,8 +419,12 @@ def _run(args) -> int:
         if start_info["adopted"] and relay.tick is not None:
             return      # a start already adopted and data flowing: keep the timeline (a change is reported)
         dropped = relay.adopt_start(t0_sides)
+        with llock:
+            lb = learned.offset_lb[role]
+        # offset_lb_s: the sender's clock minus the relay's, bounded from below by the quickest hello; on one host
+        # (a shared CLOCK_MONOTONIC) it is minus that hello's one-way time, by which the adopted tick 0 is late
         start_info.update(source=f"{role}'s hello", adopted=start_info["adopted"] + 1, monotonic_s=t0_sides,
-                          dropped_in_flight=relay.dropped_on_start)
+                          dropped_in_flight=relay.dropped_on_start, offset_lb_s=lb, hellos_seen=dict(hellos))
         print(f"teleop-link: scenario time 0 from the {role}'s start handshake: monotonic {t0_sides:.6f} s "
               f"({t0_sides - now:+.3f} s from now); fault windows count from it"
               + (f"; {dropped} frames queued on the provisional timeline dropped" if dropped else ""), flush=True)

@@ -36,7 +36,11 @@ Key expressions (session ``S``): ``teleop/S/master/state`` and ``teleop/S/slave/
 ``teleop/S/estop`` (the emergency stop of :mod:`link.estop`: put by the ``operator`` identity -- ``teleop estop
 --secure DIR`` with the ``operator`` certificate, signing with ``hmac.key`` --, forwarded between the sides and
 echoed back to the tool as its acknowledgement). No other identity may stop the sides: a same-CA intruder
-cannot even do that.
+cannot even do that. ``teleop/S/hello/<role>`` and ``teleop/S/hello-raw/<role>`` carry the start handshake
+(its epochs and clock readings, not signed: the TLS identity and these rules say who sent them; a wrong tick 0
+from a peer holding a side's certificate is beyond this profile's adversary). The liveliness tokens
+(``teleop/S/alive/<role>``) are not granted: under this profile a side's "no relay seen" hint and
+``python -m link.health`` cannot see them.
 """
 
 from __future__ import annotations
@@ -70,6 +74,14 @@ PUBLICATIONS = (
     ("estop", "slave", "master"),
     ("estop", "master", "operator"),         # and back to the tool (its acknowledgement)
     ("estop", "slave", "operator"),
+    # the start handshake (link/handshake.py: tick 0 agreed without --start-at); missing until issue 9's
+    # follow-up, so a secure pair started as README says waited 60 s and exited 3 ("peer never heard")
+    ("hello/master", "master", "slave"),     # inline placement
+    ("hello/slave", "slave", "master"),
+    ("hello-raw/master", "master", "link"),  # relay placement: the relay forwards hello-raw -> hello
+    ("hello/master", "link", "slave"),
+    ("hello-raw/slave", "slave", "link"),
+    ("hello/slave", "link", "master"),
 )
 #: (key suffix, querying role, answering role): every query the profile allows.
 QUERIES = (

@@ -168,6 +168,32 @@ def listening_tcp_ports(pid: int | str = "self") -> set[int]:
     return ports
 
 
+def engaged_fraction(out: Path, role: str) -> tuple[float, float]:
+    """A running side's tick log so far (``<out>/<role>.ticklog``, appended every 0.25 s): (seconds of ticks
+    logged, fraction of them not in the safe state). (0, 0) while there is no log yet."""
+    from common.runtime.ticklog import TickLogError, open_log
+    try:
+        log = open_log(out / f"{role}.ticklog")
+    except (TickLogError, FileNotFoundError):
+        return 0.0, 0.0
+    if not log.n_rows:
+        return 0.0, 0.0
+    safe = log.rows[f"c{list(log.channels).index('link/safe')}"]
+    return log.n_rows * 1e-4, float(np.mean(safe < 0.5))
+
+
+def wait_engaged(out: Path, role: str, *, min_s: float, fraction: float, timeout_s: float) -> tuple[float, float]:
+    """Wait until a running side has logged at least ``min_s`` of ticks of which at least ``fraction`` were out
+    of its safe state (engaged with its peer): on a loaded host the peer may come up seconds late, and a test
+    acting on the run at a fixed time would then act on a side still waiting. Returns the last reading."""
+    t_end = time.monotonic() + timeout_s
+    got = engaged_fraction(out, role)
+    while (got[0] < min_s or got[1] < fraction) and time.monotonic() < t_end:
+        time.sleep(0.1)
+        got = engaged_fraction(out, role)
+    return got
+
+
 def read_summary(out: Path) -> dict:
     return json.loads((Path(out) / "summary.json").read_text())
 

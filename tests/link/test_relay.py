@@ -366,11 +366,22 @@ direction = "to_slave"
     finally:
         procs.cleanup()
     assert t_changed < at_s, f"the config change came at {t_changed:.2f} s, after the window opened"
-    for side in ("slave", "master"):          # the relay's tick 0 is the sides' (late by a hello's one-way time)
-        t0_side = ph.read_summary(tmp_path / side)["start"]["tick0_monotonic_s"]
-        lo = 0.0 if side == "slave" else -2e-3   # the master's tick 0 is the slave's through its own offset estimate
-        assert lo <= start_at - t0_side < 2e-3, (side, start_at, t0_side)
     relay_log = (tmp_path / "relay.log").read_text()
+    # the relay's tick 0 is the sides', late by the quickest hello's one-way time (StartFromHellos): exactly that
+    # on one host, where the relay's offset bound is minus it. That time is microseconds on a quiet loopback and
+    # was 3.9 ms on CI's loaded host (a handful of hellos, each waiting for a CPU), hence no fixed bound of ms
+    # on the error itself, only "not seconds off" (a relay counting from its own start would be)
+    start_info = _relay_last_counters(relay_log).get("start") or {}
+    assert start_info.get("source") == "slave's hello", start_info
+    one_way_s, t0_relay = -start_info["offset_lb_s"], start_info["monotonic_s"]
+    print("relay tick 0 late by", t0_relay - ph.read_summary(tmp_path / "slave")["start"]["tick0_monotonic_s"],
+          "s; quickest hello one-way", one_way_s, "s; hellos", start_info.get("hellos_seen"))
+    for side in ("slave", "master"):
+        t0_side = ph.read_summary(tmp_path / side)["start"]["tick0_monotonic_s"]
+        if side == "slave":
+            assert 0.0 <= t0_relay - t0_side == pytest.approx(one_way_s, abs=2e-6), (t0_relay, t0_side, start_info)
+        # the master's tick 0 is the slave's through its own offset estimate (within its round trip)
+        assert -2e-3 <= t0_relay - t0_side < 0.1, (side, t0_relay, t0_side)
     dt = 1e-4
     s_rec, m_rec = ph.read_records(tmp_path / "slave"), ph.read_records(tmp_path / "master")
     t_s, safe_s, age_s = s_rec["tick"] * dt, s_rec["link/safe"] > 0.5, s_rec["link/age_ms"]

@@ -232,15 +232,15 @@ def test_secure_relay_forwards_and_answers_control_queries_only_from_the_operato
     session = "rel" + uuid.uuid4().hex[:8]
     ep_s, ep_r = f"tls/127.0.0.1:{ph.free_port()}", f"tls/127.0.0.1:{ph.free_port()}"
     sec = ("--secure", str(secure_dir))
-    start_at = time.monotonic() + 3.0
-    kw = dict(scenario=ph.DEMO_SCENARIO, duration_s=2.5, start_at=start_at, realtime=False,
-              extra=sec + ("--placement", "relay"))
+    # no --start-at: the sides agree on tick 0 in their handshake, through the relay (as users start them), so
+    # a relay that takes seconds to open its TLS session on a loaded host delays the run instead of eating it
+    # (with a fixed start 3 s ahead, CI saw the slave receive 25 % of the master's messages)
+    kw = dict(scenario=ph.DEMO_SCENARIO, duration_s=2.5, realtime=False, extra=sec + ("--placement", "relay"))
     sp = procs.start_side("slave", tmp_path / "slave", session, listen=ep_s, **kw)
     relay = procs.start([sys.executable, "-m", "link", *sec, "--listen", ep_r, "--connect", ep_s,
                          "--scenario", str(ph.DEMO_SCENARIO), "--session", session, "--duration-s", "60"],
                         log=tmp_path / "relay.log")
     mp = procs.start_side("master", tmp_path / "master", session, connect=ep_r, **kw)
-    time.sleep(max(0.0, start_at - time.monotonic()))
     t_end = time.monotonic() + 30.0       # a loaded machine: the relay may still be opening its Zenoh session
     while "teleop-link: relaying" not in (tmp_path / "relay.log").read_text() and time.monotonic() < t_end:
         assert relay.poll() is None, (tmp_path / "relay.log").read_text()

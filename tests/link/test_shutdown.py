@@ -35,7 +35,12 @@ def test_signal_gives_safe_state_summary_and_exit_zero(tmp_path, sig):
                                            duration_s=30, start_at=start), env=env, stdout=subprocess.PIPE,
                               stderr=subprocess.STDOUT, text=True)
     try:
-        time.sleep(3.0 + 2.5)                      # start instant plus 2.5 s of control
+        # the start instant plus 2.5 s of control, and on a loaded host (where the master may come up seconds
+        # after the start instant, the slave safe until then) until the slave has been engaged most of its run,
+        # so that the records below begin with a stretch of normal operation
+        time.sleep(3.0 + 2.5)
+        ph.wait_engaged(tmp_path / "slave", "slave", min_s=2.5, fraction=0.6,
+                        timeout_s=max(0.1, start + 12.0 - time.monotonic()))
         if sig == signal.SIGINT:
             os.killpg(slave.pid, sig)              # Ctrl-C: the side and its children
         else:
