@@ -16,7 +16,8 @@ $(STAMP): pyproject.toml
 setup: $(STAMP)
 
 ## make demo: the main job (see README). Every target first compiles the simulation core once (numba, cached
-## on disk next to the sources: about 100 s on a fresh checkout of a loaded 2-core machine, seconds afterwards)
+## on disk in .numba-cache/, keyed by the sources: about 100-160 s on a fresh checkout of a loaded 2-core
+## machine and after a change to a kernel's source, seconds afterwards)
 demo: $(STAMP)
 	$(BIN)/python -m teleop.warm
 	$(BIN)/teleop demo
@@ -24,7 +25,7 @@ demo: $(STAMP)
 ## make test: the test suite
 test: $(STAMP)
 	$(BIN)/python -m teleop.warm
-	$(BIN)/python -m pytest -q
+	$(BIN)/python -m pytest -q --durations=15
 
 ## make bench: performance figures (not part of the test suite)
 bench: $(STAMP)
@@ -32,7 +33,7 @@ bench: $(STAMP)
 	$(BIN)/python -m bench
 
 clean:
-	rm -rf $(VENV) runs .pytest_cache
+	rm -rf $(VENV) runs .pytest_cache .numba-cache
 
 ## make compose-demo: the demo as containers (docker-compose.yml): builds the image (BASE=IMAGE overrides its
 ## base, BASE=local builds on a Debian base made here with debootstrap; RELAY=1 runs master -> link -> slave),

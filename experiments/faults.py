@@ -290,7 +290,7 @@ def evaluate(sc: BilateralScenario, fault: Fault, pieces: dict, reference: dict 
 # ------------------------------------------------------------------------------------------------ runs
 def run_lockstep_case(name: str, fault: Fault, reference: dict | None = None) -> dict:
     """One lockstep case: run the scenario with this fault through the node loop and evaluate it."""
-    from experiments.lockstep import run_nodes
+    from experiments.fused import run_nodes_fused as run_nodes   # run_nodes bit for bit, compiled
     sc = lockstep_scenario(fault)
     t = time.perf_counter()
     rec = run_nodes(sc)
@@ -315,7 +315,7 @@ def _lockstep_job(args):
 
 def run_lockstep(out: Path, jobs: int = 2, only: str | None = None) -> list[dict]:
     """Every lockstep case (``only``: those whose name contains it), ``jobs`` at a time."""
-    from experiments.lockstep import run_nodes
+    from experiments.fused import run_nodes_fused as run_nodes   # run_nodes bit for bit, compiled
     cases = [(n, f) for n, f in lockstep_catalogue() if only is None or only in n]
     if not cases:
         return []
@@ -334,7 +334,7 @@ def run_lockstep(out: Path, jobs: int = 2, only: str | None = None) -> list[dict
 def run_processes(out: Path, only: str | None = None, log=print) -> list[dict]:
     """Every real-process case, one after the other (each takes the CPU's two cores)."""
     from experiments import fault_procs
-    from experiments.lockstep import run_nodes
+    from experiments.fused import run_nodes_fused as run_nodes   # run_nodes bit for bit, compiled
     cases = [(n, f) for n, f in process_catalogue() if only is None or only in n]
     if not cases:
         return []

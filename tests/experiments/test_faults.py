@@ -17,7 +17,8 @@ import pytest
 from common.config import apply_overrides, dump_toml, load_toml, merge, to_dict
 from common.params import ConfigError
 from experiments import faults as F
-from experiments.lockstep import run, run_nodes
+from experiments.fused import run_nodes_fused as run_nodes   # lockstep.run_nodes bit for bit (test_fused.py)
+from experiments.lockstep import run
 from link.model import LinkFault
 from link.scenario import BilateralScenario, Fault
 
