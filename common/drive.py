@@ -118,10 +118,23 @@ def drive_brake(p, s, velocity):
 
 
 @kernel
-def drive_acted_k(p, s):
+def drive_acted_k(P, o, s):
     """Whether the watchdog has replaced the held command on the ticks since the law's last step (it braked or
-    coasted; never with ``on_timeout = "hold"``)."""
-    return s[DR_STALE] > p[DR_TIMEOUT] and int(p[DR_ON_TIMEOUT]) != ON_HOLD
+    coasted; never with ``on_timeout = "hold"``). ``P[o:]``: the drive's parameter block (read in place: no
+    array view made per tick), ``s``: its state."""
+    return s[DR_STALE] > P[o + DR_TIMEOUT] and int(P[o + DR_ON_TIMEOUT]) != ON_HOLD
+
+
+@kernel
+def restart_law_k(S, law_off, law_n, flag_slot, u_slot, u_slot_applied, drive_off):
+    """A side's law restarted (both sides' ``restart_law``): its state block ``S[law_off:law_off + law_n]``
+    afresh (a new law's state is all zeros; the sides check that when built), the restart request
+    ``S[flag_slot] = 1`` with the input the drive applied (``S[u_slot] = S[u_slot_applied]``: the law's next
+    step starts from it), the drive's restart counter, and no last step (the next step spans one tick)."""
+    S[law_off:law_off + law_n] = 0.0
+    S[flag_slot], S[u_slot] = 1.0, S[u_slot_applied]
+    S[drive_off + DR_RESTARTS] += 1.0
+    S[drive_off + DR_LAST] = -1.0
 
 
 @kernel

@@ -41,7 +41,6 @@ non-inlined kernel calls, mostly inside ``link.kernels`` and the sides).
 
 from __future__ import annotations
 
-import dataclasses
 import time
 
 import numpy as np
@@ -51,10 +50,9 @@ from common.jit import kernel
 from common.plants import S_V, S_X, plant_contact_force
 from common.smc import HC_MODE
 from link import kernels as K
-from link.scenario import task_law
-from master.side import (MP_O_HAND, MP_O_HAND_N, MP_OS_PLANT, MS_F_HAT, MS_U, MS_X_MEAS, MasterSide,
+from master.side import (MP_O_HAND, MP_O_HAND_N, MP_OS_PLANT, MS_F_HAT, MS_U, MS_X_MEAS,
                          master_hold_kernel, master_step_kernel)
-from slave.side import (SP_O_WALL, SP_O_WALL_N, SP_OS_LAW, SP_OS_PLANT, SS_F_HAT, SS_U, SS_X_MEAS, SlaveSide,
+from slave.side import (SP_O_WALL, SP_O_WALL_N, SP_OS_LAW, SP_OS_PLANT, SS_F_HAT, SS_U, SS_X_MEAS,
                         slave_hold_kernel, slave_refill_noise_kernel, slave_step_kernel)
 
 #: the records, in run_nodes' order (rows of the kernel's record array)
@@ -224,25 +222,11 @@ def run_nodes_fused(sc, miss_master: np.ndarray | None = None, miss_slave: np.nd
     ``stats`` (a dict, optional) receives ``loop_s`` (seconds inside the compiled loop), ``setup_s`` (building
     the sides and nodes), ``kernel_calls`` and the count of each return code (``returns``: how often the
     node's Python ran)."""
-    from experiments.lockstep import _Loopback
+    from experiments.lockstep import _Loopback, node_pair
     from link.model import _advance_faults
-    from link.node import Node
 
     dt = sc.dt_s
-    n = int(round(sc.duration_s / dt))
-    node_p = dataclasses.replace(sc.node, placement="inline")
-    down = {"master": [], "slave": []}
-    for f in sc.faults:
-        if f.kind in ("kill_master", "kill_slave"):
-            down[f.kind[5:]].append((int(round(f.at_s / dt)), int(round((f.at_s + f.duration_s) / dt))))
-
-    def new_master(tr):
-        side = MasterSide(sc.master, sc.arch, dt, sc.beta, task_law(sc, 0) if sc.arch == "c" else None)
-        return side, Node("master", side, node_p, tr, dt, link_in=sc.link_params("to_master"), seed=2 * sc.seed + 1)
-
-    def new_slave(tr):
-        side = SlaveSide(sc.slave, sc.arch, dt, sc.alpha, task_law(sc, 1) if sc.arch == "c" else None)
-        return side, Node("slave", side, node_p, tr, dt, link_in=sc.link_params("to_slave"), seed=2 * sc.seed)
+    n, down, new_master, new_slave = node_pair(sc)
 
     for name, miss in (("miss_master", miss_master), ("miss_slave", miss_slave)):
         if miss is not None and len(miss) < n:

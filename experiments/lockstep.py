@@ -132,6 +132,35 @@ def miss_pattern(n_ticks: int, fraction: float, run_ticks: tuple[int, int] = (1,
     return miss
 
 
+def node_pair(sc: BilateralScenario):
+    """What a lockstep driver of two nodes needs, built as the processes build it: ``(n_ticks, down,
+    new_master, new_slave)``. ``down[role]``: the ``[start, end)`` ticks of that side's ``kill_*`` faults;
+    ``new_master(transport)`` / ``new_slave(transport)``: a fresh side and its node on ``transport`` (inline
+    link placement, the processes' link seeds: slave ``2 seed``, master ``2 seed + 1``). Shared by
+    :func:`run_nodes` and :func:`experiments.fused.run_nodes_fused`."""
+    import dataclasses
+
+    from link.node import Node
+
+    dt = sc.dt_s
+    n = int(round(sc.duration_s / dt))
+    node_p = dataclasses.replace(sc.node, placement="inline")
+    down = {"master": [], "slave": []}
+    for f in sc.faults:
+        if f.kind in ("kill_master", "kill_slave"):
+            down[f.kind[5:]].append((int(round(f.at_s / dt)), int(round((f.at_s + f.duration_s) / dt))))
+
+    def new_master(tr):
+        side = MasterSide(sc.master, sc.arch, dt, sc.beta, task_law(sc, 0) if sc.arch == "c" else None)
+        return side, Node("master", side, node_p, tr, dt, link_in=sc.link_params("to_master"), seed=2 * sc.seed + 1)
+
+    def new_slave(tr):
+        side = SlaveSide(sc.slave, sc.arch, dt, sc.alpha, task_law(sc, 1) if sc.arch == "c" else None)
+        return side, Node("slave", side, node_p, tr, dt, link_in=sc.link_params("to_slave"), seed=2 * sc.seed)
+
+    return n, down, new_master, new_slave
+
+
 def run_nodes(sc: BilateralScenario, miss_master: np.ndarray | None = None,
               miss_slave: np.ndarray | None = None) -> dict[str, np.ndarray]:
     """Run the scenario through two :class:`link.node.Node` loops (the processes' runtime) in lockstep.
@@ -156,26 +185,8 @@ def run_nodes(sc: BilateralScenario, miss_master: np.ndarray | None = None,
     the held command, the drive's watchdog and the node's overload supervisor act; nothing read or sent).
     ``overload_m`` / ``overload_s`` record 1 while that node is in its overload safe state.
     """
-    import dataclasses
-
-    from link.node import Node
-
     dt = sc.dt_s
-    n = int(round(sc.duration_s / dt))
-    node_p = dataclasses.replace(sc.node, placement="inline")
-    down = {"master": [], "slave": []}
-    for f in sc.faults:
-        if f.kind in ("kill_master", "kill_slave"):
-            down[f.kind[5:]].append((int(round(f.at_s / dt)), int(round((f.at_s + f.duration_s) / dt))))
-
-    def new_master(tr):
-        side = MasterSide(sc.master, sc.arch, dt, sc.beta, task_law(sc, 0) if sc.arch == "c" else None)
-        return side, Node("master", side, node_p, tr, dt, link_in=sc.link_params("to_master"), seed=2 * sc.seed + 1)
-
-    def new_slave(tr):
-        side = SlaveSide(sc.slave, sc.arch, dt, sc.alpha, task_law(sc, 1) if sc.arch == "c" else None)
-        return side, Node("slave", side, node_p, tr, dt, link_in=sc.link_params("to_slave"), seed=2 * sc.seed)
-
+    n, down, new_master, new_slave = node_pair(sc)
     tm, ts = _Loopback(), _Loopback()
     m, nm = new_master(tm)
     s, ns = new_slave(ts)

@@ -24,8 +24,8 @@ import math
 import numpy as np
 
 from common.bilateral import MasterForceLaw, PeerSample, SideArrays, TaskLaw, master_force_step, task_step
-from common.drive import (DR_LAST, DR_P_SIZE, DR_RESTARTS, DR_S_SIZE, DR_U_CMD, Drive, drive_acted_k,
-                          drive_brake, drive_resume, drive_stale)
+from common.drive import (DR_P_SIZE, DR_S_SIZE, DR_U_CMD, Drive, drive_acted_k, drive_brake, drive_resume,
+                          drive_stale, restart_law_k)
 from common.environment import evaluate, pack_trajectory, trajectory_eval
 from common.jit import kernel
 from common.observers import FO_P_SIZE, FO_S_SIZE, ForceObserver, ObserverState, force_observer_step
@@ -50,12 +50,7 @@ MS_HDR = 8
 def master_restart_law_k(P, S):
     """:meth:`MasterSide.restart_law` in the step (see :func:`slave.side.slave_restart_law_k`): the law's state
     afresh, its first step from the input the drive applied, over one tick."""
-    so = int(P[MP_OS_LAW])
-    S[so:so + int(P[MP_OS_LAW_N])] = 0.0
-    S[MS_RESTART], S[MS_RESTART_U] = 1.0, S[MS_U]
-    od = int(P[MP_OS_DRIVE])
-    S[od + DR_RESTARTS] += 1.0
-    S[od + DR_LAST] = -1.0
+    restart_law_k(S, int(P[MP_OS_LAW]), int(P[MP_OS_LAW_N]), MS_RESTART, MS_RESTART_U, MS_U, int(P[MP_OS_DRIVE]))
 
 
 @kernel
@@ -80,7 +75,7 @@ def master_step_kernel(P, S, tick, peer_position, peer_force, peer_age_ticks, ha
     f_hat = force_observer_step(obs_p, obs_s, x_meas, S[MS_U])
     # update: ticks since the law's last step, and the input it resumes from (its own unless restarted: after
     # the overload safe state, or when the drive's watchdog acted on the ticks the loop missed)
-    if drive_acted_k(P[int(P[MP_O_DRIVE]):], drive_s) and S[MS_RESTART] == 0.0:
+    if drive_acted_k(P, int(P[MP_O_DRIVE]), drive_s) and S[MS_RESTART] == 0.0:
         master_restart_law_k(P, S)
     n = drive_resume(drive_s, tick)
     has_u_prev = S[MS_RESTART] != 0.0
@@ -160,6 +155,9 @@ class MasterSide:
         self.obs_state = ObserverState(s=arr.state("obs"))
         self._law_s = arr.state("law")
         self.law_state = self.law.new_state(s=self._law_s)
+        if self._law_s.any():
+            raise ValueError(f"{type(self.law).__name__}: a new law state must be all zeros (restart_law_k "
+                             f"restarts a law by zeroing its block)")
         # the drive (common/drive.py): its command watchdog, and the law's elapsed ticks between steps
         self.drive = Drive(p.drive, dt_s, mp.torque_constant_nm_per_a, mp.current_limit_a, S=arr.state("drive"))
         hand = pack_trajectory(p.hand.intent)
@@ -210,8 +208,9 @@ class MasterSide:
         master_hold_kernel(self.P, self.S, int(tick), bool(brake))
 
     def restart_law(self) -> None:
-        """After the overload safe state: the law's next step starts from a fresh state and the input the
-        drive applied (bumpless: no stale accumulated command, no old sliding variable)."""
+        """After the overload safe state (and, from the step itself, after the drive's watchdog acted): the
+        law's next step starts from a fresh state and the input the drive applied (bumpless: no stale
+        accumulated command, no old sliding variable)."""
         master_restart_law_k(self.P, self.S)
 
     def step(self, tick: int, peer: PeerSample | None) -> PeerSample:

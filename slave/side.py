@@ -56,8 +56,8 @@ import numpy as np
 
 from common.bilateral import (PeerSample, SideArrays, SlaveHybridLaw, SlavePositionLaw, TaskLaw, slave_hybrid_step,
                               slave_position_step, task_step)
-from common.drive import (DR_LAST, DR_P_SIZE, DR_RESTARTS, DR_S_SIZE, DR_U_CMD, Drive, drive_acted_k,
-                          drive_brake, drive_resume, drive_stale)
+from common.drive import (DR_P_SIZE, DR_S_SIZE, DR_U_CMD, Drive, drive_acted_k, drive_brake, drive_resume,
+                          drive_stale, restart_law_k)
 from common.environment import evaluate, pack_trajectory, trajectory_eval
 from common.jit import kernel
 from common.observers import (FO_P_SIZE, FO_S_SIZE, SO_P_SIZE, SO_S_SIZE, ForceObserver, ObserverState,
@@ -187,12 +187,7 @@ def slave_restart_law_k(P, S):
     the law's old contact current into a slave the brake had just let the wall push back: a 3 ms stall while
     holding the wall at 1.0x its force limit rebounded to 1.12-1.48x (issue 9's campaign, 9 of 16 runs,
     reproduced bit for bit by replaying the runs' recorded missed ticks in lockstep; ``tests/link/test_overload.py``)."""
-    so = int(P[SP_OS_LAW])
-    S[so:so + int(P[SP_OS_LAW_N])] = 0.0
-    S[SS_RESTART], S[SS_RESTART_U] = 1.0, S[SS_U]
-    od = int(P[SP_OS_DRIVE])
-    S[od + DR_RESTARTS] += 1.0
-    S[od + DR_LAST] = -1.0
+    restart_law_k(S, int(P[SP_OS_LAW]), int(P[SP_OS_LAW_N]), SS_RESTART, SS_RESTART_U, SS_U, int(P[SP_OS_DRIVE]))
     S[SS_HAS_REF_PREV], S[SS_REF_PREV], S[SS_REF_STEP_PREV] = 0.0, 0.0, 0.0
 
 
@@ -231,7 +226,7 @@ def slave_step_kernel(P, S, tick, peer_position, peer_force, peer_age_ticks, has
         v_cap, r_dot, has_v, v_hat = math.inf, 0.0, False, 0.0
     else:
         x_meas, f_hat = _sense_re40(P, S)
-        if drive_acted_k(P[int(P[SP_O_DRIVE]):], drive_s) and S[SS_RESTART] == 0.0:
+        if drive_acted_k(P, int(P[SP_O_DRIVE]), drive_s) and S[SS_RESTART] == 0.0:
             slave_restart_law_k(P, S)     # the drive's watchdog acted while the loop was away
         has_v, v_hat = S[SS_HAS_V_HAT] != 0.0, S[SS_V_HAT]
         n = 0   # set below, after the reference (as the law's inputs are formed in this order)
@@ -391,6 +386,9 @@ class SlaveSide:
                 header.update({SP_O_SPEED: arr.param(self.speed_obs.P), SP_OS_SPEED: arr.s_offset("speed")})
         self._law_s = arr.state("law")
         self.law_state = self.law.new_state(s=self._law_s)
+        if self._law_s.any():
+            raise ValueError(f"{type(self.law).__name__}: a new law state must be all zeros (restart_law_k "
+                             f"restarts a law by zeroing its block)")
         self.alpha = alpha
         self.force_limit = p.force_limit
         lo, hi, v_max = p.reference_limits()
