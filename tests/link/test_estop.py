@@ -776,16 +776,25 @@ def test_teleop_estop_stops_and_clears_both_real_processes(tmp_path):
         # the sides run until this test interrupts them (SIGINT: safe state, flush, exit 0), so a loaded machine
         # on which each estop tool takes seconds to start cannot end the run before the clear arrives
         dur = 120.0
-        s = procs.start_side("slave", tmp_path / "slave", session, listen=ep, start_at=start_at, duration_s=dur)
+        # the operator starts moving at 8 s (not 2 s), so the stop lands while the slave is at rest however late
+        # the sides come up: beside the load harness they started 1.4-4.2 s after the start instant, and a stop
+        # landing in motion measures the slave's stopping distance (CI: 20 mrad from 0.4 rad/s), not its hold
+        still = ("master.hand.intent.times_s=[0.0, 8.0, 11.0, 14.0, 17.0, 20.0]",)
+        s = procs.start_side("slave", tmp_path / "slave", session, listen=ep, start_at=start_at, duration_s=dur,
+                             overrides=still)
         time.sleep(0.3)
         m = procs.start_side("master", tmp_path / "master", session, connect=ep, start_at=start_at,
-                             duration_s=dur)
+                             duration_s=dur, overrides=still)
         cli = [sys.executable, "-m", "teleop.cli", "estop", "--session", session, "--connect", ep,
                "--repeat-s", "0.5", "--wait-s", "5"]
         # the tool takes 1-2 s to start on a loaded machine: the events' ticks in the summaries say when each
-        # command arrived; the stop lasts at least as long as the clear's tool takes to start
+        # command arrived; the stop lasts at least as long as the clear's tool takes to start. The stop is
+        # issued once both sides run and are engaged (a side that is not up yet applies it on its first ticks,
+        # which the latency below would count: 0.65-2.4 s under the harness)
         while time.monotonic() < start_at + 1.0:
             time.sleep(0.05)
+        for role in ("slave", "master"):
+            ph.wait_engaged(tmp_path / role, role, min_s=0.5, fraction=0.5, timeout_s=60.0)
         t_stop_s = time.monotonic() - start_at
         r1 = subprocess.run(cli, env=env, capture_output=True, text=True, timeout=60)
         time.sleep(0.5)

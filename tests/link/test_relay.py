@@ -426,9 +426,14 @@ direction = "to_slave"
     assert safe_m[m_window].mean() < 0.5 and np.median(m_rec["link/age_ms"][m_window]) < 30.0, figures
     counters = _relay_last_counters(relay_log)
     assert counters, relay_log[-2000:]
-    # the master publishes every 4th tick: 2500 frames/s, about dur_s * 2500 of them sent in the window
+    # the master publishes every 4th tick: 2500 frames/s, about dur_s * 2500 of them sent in the window. The
+    # relay cuts what reaches it in the window, so frames a starved relay or Zenoh queue held from before the
+    # window are cut too: beside the load harness and a viewer it cut 2854 (1.14 windows' worth). The upper
+    # bound allows that backlog up to the same `slack` as above; that the cut lasted its duration, no longer, is
+    # asserted by the slave's safe exit within 0.6 s of the window's end
     n_win = dur_s / (4 * dt)
-    assert 0.5 * n_win <= counters["to_slave"]["counters"]["dropped_outage"] <= 1.05 * n_win, counters
+    n_backlog = slack / (4 * dt)
+    assert 0.5 * n_win <= counters["to_slave"]["counters"]["dropped_outage"] <= 1.05 * n_win + n_backlog, counters
     assert counters["to_master"]["counters"]["dropped_outage"] == 0, counters
     assert math.isclose(counters["to_master"]["delay_ms"], 25.0)
 

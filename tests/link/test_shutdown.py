@@ -28,19 +28,21 @@ def test_signal_gives_safe_state_summary_and_exit_zero(tmp_path, sig):
     start = time.monotonic() + 3.0
     env = ph.child_env(tmp_path)
     slave = subprocess.Popen(ph.side_args("slave", tmp_path / "slave", session, listen=f"tcp/127.0.0.1:{port}",
-                                          duration_s=30, start_at=start, rerun=f"save={tmp_path / 's.rrd'}"),
+                                          duration_s=60, start_at=start, rerun=f"save={tmp_path / 's.rrd'}"),
                              env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
                              start_new_session=True)
     master = subprocess.Popen(ph.side_args("master", tmp_path / "master", session, connect=f"tcp/127.0.0.1:{port}",
-                                           duration_s=30, start_at=start), env=env, stdout=subprocess.PIPE,
+                                           duration_s=60, start_at=start), env=env, stdout=subprocess.PIPE,
                               stderr=subprocess.STDOUT, text=True)
     try:
         # the start instant plus 2.5 s of control, and on a loaded host (where the master may come up seconds
         # after the start instant, the slave safe until then) until the slave has been engaged most of its run,
         # so that the records below begin with a stretch of normal operation
         time.sleep(3.0 + 2.5)
-        ph.wait_engaged(tmp_path / "slave", "slave", min_s=2.5, fraction=0.6,
-                        timeout_s=max(0.1, start + 12.0 - time.monotonic()))
+        # (the run is 60 s long so that waiting up to 25 s still signals it well before half its ticks)
+        got = ph.wait_engaged(tmp_path / "slave", "slave", min_s=2.5, fraction=0.6,
+                              timeout_s=max(0.1, start + 25.0 - time.monotonic()))
+        assert got[1] >= 0.6, f"the slave was not engaged with its master within 25 s of the start: {got}"
         if sig == signal.SIGINT:
             os.killpg(slave.pid, sig)              # Ctrl-C: the side and its children
         else:
