@@ -235,6 +235,8 @@ def _run(role, build_side, scenario_cls, args) -> int:
         eps = ", ".join([f"listen {x}" for x in listen] + [f"connect {x}" for x in connect]) or "no endpoint"
         raise ConfigError(f"cannot open the Zenoh session ({eps}): {str(e).strip().splitlines()[0][:300]}") \
             from None
+    for w in transport.warnings:
+        print(f"teleop-{role}: warning: {w}", file=sys.stderr)
     from link.handshake import (Handshake, HandshakeError, HelloChannel, alive_key, declare_alive, hello_keys,
                                 relay_presence)
     alive = declare_alive(transport._session, alive_key(args.session, role))

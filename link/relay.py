@@ -51,6 +51,7 @@ import argparse
 import dataclasses
 import json
 import math
+import os
 import signal
 import sys
 import threading
@@ -343,6 +344,14 @@ def _run(args) -> int:
     out = {"to_slave": k.master, "to_master": k.slave}
     inbox = {"to_slave": [], "to_master": []}
     ilock = threading.Lock()
+    # the relay is link infrastructure beside two real-time loops: its loop and Zenoh threads (created by the
+    # open below, inheriting it) run at link.transport.ZENOH_NICE, or a busy host starves its forwarding
+    from link.transport import ZENOH_NICE
+    try:
+        os.setpriority(os.PRIO_PROCESS, 0, ZENOH_NICE)
+    except OSError as e:
+        print(f"teleop-link: warning: cannot set nice {ZENOH_NICE} ({e.strerror}); a busy host may starve the "
+              f"relay's forwarding", file=sys.stderr)
     session = zenoh.open(zconf)
     pubs = {name: session.declare_publisher(key, congestion_control=zenoh.CongestionControl.DROP,
                                             priority=zenoh.Priority.REAL_TIME, express=True)

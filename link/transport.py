@@ -448,17 +448,35 @@ def _cpu_set(cpus) -> tuple[frozenset[int] | None, list[str]]:
     return frozenset(use), []
 
 
-def _open_on(zenoh, zconf, cpus):
-    """``zenoh.open`` with the calling thread restricted to ``cpus`` meanwhile: the Zenoh runtime threads it
-    creates inherit that affinity; the calling thread gets its own back afterwards."""
+#: nice value of the Zenoh runtime threads of a pinned (real-time) session: they share their CPUs with the peer
+#: side's SCHED_FIFO loop and whatever else runs there, and at nice 0 the load harness's 3 busy workers per CPU
+#: starved them (beside the harness and a viewer, through the relay: 1,101 of 12,127 delivered frames reached
+#: the slave's node). Nice is per thread on Linux and inherited at thread creation, like the affinity.
+ZENOH_NICE = -10
+
+
+def _open_on(zenoh, zconf, cpus, warnings: list | None = None):
+    """``zenoh.open`` with the calling thread restricted to ``cpus`` (and at :data:`ZENOH_NICE`) meanwhile: the
+    Zenoh runtime threads it creates inherit that affinity and weight; the calling thread gets its own back
+    afterwards. Lowering the nice value needs CAP_SYS_NICE; without it a warning is added to ``warnings``."""
     if cpus is None:
         return zenoh.open(zconf)
     before = os.sched_getaffinity(0)
+    nice_before = os.getpriority(os.PRIO_PROCESS, 0)      # who = 0: the calling thread (Linux)
     os.sched_setaffinity(0, cpus)
+    try:
+        os.setpriority(os.PRIO_PROCESS, 0, ZENOH_NICE)
+    except OSError as e:
+        nice_before = None
+        if warnings is not None:
+            warnings.append(f"zenoh threads: cannot set nice {ZENOH_NICE} ({e.strerror}); they run at nice "
+                            f"{os.getpriority(os.PRIO_PROCESS, 0)} and a busy host may starve them")
     try:
         return zenoh.open(zconf)
     finally:
         os.sched_setaffinity(0, before)
+        if nice_before is not None:
+            os.setpriority(os.PRIO_PROCESS, 0, nice_before)
 
 
 _OPEN: "weakref.WeakSet[ZenohTransport]" = weakref.WeakSet()
@@ -518,7 +536,7 @@ class ZenohTransport:
         cpus, w = _cpu_set(thread_cpus)
         self.warnings = self.warnings + w
         self.thread_cpus = cpus
-        self._session = _open_on(zenoh, zconf, cpus)
+        self._session = _open_on(zenoh, zconf, cpus, self.warnings)
         try:
             self._pub = self._session.declare_publisher(
                 pub_key,

@@ -139,6 +139,11 @@ def test_secure_slave_accepts_only_the_master(procs, secure_dir, tmp_path, recor
     rogues = {k: _start(procs, _rogue_args(k, port, session, secure_dir))
               for k in ("plain", "nocert", "otherca", "intruder", "forger")}
     time.sleep(1.0)
+    # beside the load harness a side may still be importing at this point (seen: no socket yet 4.5 s after its
+    # start): wait for the slave's session to be open before reading both sides' sockets
+    t_end = time.monotonic() + 30.0
+    while port not in ph.listening_tcp_ports(s.pid) and time.monotonic() < t_end and s.poll() is None:
+        time.sleep(0.1)
     master_listens = ph.listening_tcp_ports(m.pid)
     slave_listens = ph.listening_tcp_ports(s.pid)
     # the emergency stop: the intruder (holding the stolen message key) cannot stop the slave, the operator can
