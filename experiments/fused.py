@@ -57,9 +57,9 @@ from slave.side import (SP_O_WALL, SP_O_WALL_N, SP_OS_LAW, SP_OS_PLANT, SS_F_HAT
 
 #: the records, in run_nodes' order (rows of the kernel's record array)
 KEYS = ("t", "x_m", "x_s", "f_m", "f_s", "u_m", "u_s", "mode", "safe_m", "safe_s", "age_m", "age_s",
-        "peer_x_m", "peer_f_m", "peer_x_s", "peer_f_s", "overload_m", "overload_s")
+        "peer_x_m", "peer_f_m", "peer_x_s", "peer_f_s", "overload_m", "overload_s", "f_m_hat", "f_s_hat")
 (R_T, R_XM, R_XS, R_FM, R_FS, R_UM, R_US, R_MODE, R_SM, R_SS, R_AM, R_AS, R_PXM, R_PFM, R_PXS, R_PFS, R_OM,
- R_OS) = range(len(KEYS))
+ R_OS, R_FMH, R_FSH) = range(len(KEYS))
 
 #: what the kernel returns (its first value): done with the chunk, or the node's Python must run at that tick
 DONE, PY_READ, PY_EVENTS, PY_HOLD_EVENTS, PY_GROW_INBOX, BAD_FRAME, INBOX_FULL = range(7)
@@ -175,6 +175,7 @@ def _fused(k0, j0, phase0, k_end, up, now0, dt, latch,
                 age_rec = float(k - ni[K.N_ARR]) if ni[K.N_HAS_ARR] != 0 else -1.0
                 if slave:
                     rec[R_US, k] = S[SS_U]
+                    rec[R_FSH, k] = S[SS_F_HAT]
                     rec[R_OS, k] = 1.0 if ni[K.N_OVERLOAD] != 0 else 0.0
                     rec[R_MODE, k] = 3.0 if safe else (float(int(S[mode_off])) if mode_off >= 0 else 0.0)
                     rec[R_SS, k] = 1.0 if safe else 0.0
@@ -182,6 +183,7 @@ def _fused(k0, j0, phase0, k_end, up, now0, dt, latch,
                     rec[R_PXS, k], rec[R_PFS, k] = nf[K.F_USED_POS], nf[K.F_USED_F]
                 else:
                     rec[R_UM, k] = S[MS_U]
+                    rec[R_FMH, k] = S[MS_F_HAT]
                     rec[R_OM, k] = 1.0 if ni[K.N_OVERLOAD] != 0 else 0.0
                     rec[R_SM, k] = 1.0 if safe else 0.0
                     rec[R_AM, k] = age_rec

@@ -1,14 +1,20 @@
 """The lockstep runner: operator + master side + link + slave side + environment, tick by tick, one process.
 
 Deterministic for a seed (the link's random numbers are the only randomness), as fast as the CPU allows.
-Each tick: the master and the slave each take the newest sample their receiver holds, step, and hand their
-outgoing sample to their link direction; the links release what is due at the next tick (a 0 ms link delivers
-a sample sent at tick k at tick k+1). The scenario's link faults (``[[faults]]``, :meth:`BilateralScenario.link_params`)
-are part of each direction's link model; process faults (kills, network cuts) need real processes and are ignored.
+There is one tick: the real processes' node (:class:`link.node.Node`: encode/decode, inline link model,
+receiver, watchdog and safe state, soft-start ramps, ``node.exchange_every``) around each side, over an
+in-memory transport (what a node publishes in a tick reaches the peer's next read; the inline link then holds
+it for its delay plus one tick: a sample sent at tick k is used at tick k + 2 on a 0 ms link). So a sweep or an
+experiment judges exactly the policy the processes run. :func:`run` is :func:`run_nodes` as one compiled loop
+(:func:`experiments.fused.run_nodes_fused`, bit for bit the same); :func:`run_nodes` is the same loop in Python
+over the node objects (for missed-tick patterns, kills and debugging). The scenario's link faults
+(``[[faults]]``, :meth:`BilateralScenario.link_params`) are part of each direction's link model; ``kill_*``
+faults restart that side as the processes do; network cuts need real processes.
 
-:func:`run_nodes` runs the same two sides through the real processes' node loop (:class:`link.node.Node`:
-encode/decode, receiver, watchdog and safe state, soft-start ramps, ``node.exchange_every``) over an in-memory
-transport, still tick by tick and deterministic: what a fault does to the runtime, without processes or clocks.
+Before the slave's first master sample its node holds it where it is (peer position = own position / alpha,
+force 0), as the processes do; the policy-free loop this replaced gave the slave's law no sample instead, which
+is the only difference between the two in a quiet run (a and b: bit for bit; c: <= 4e-8 relative, through the
+task law's state).
 
 Metrics (all from true signals, SI units; see :func:`metrics`):
 ``rms_position_error`` / ``max_position_error`` (x_s - alpha x_m), ``rms_force_error`` (F_m + beta F_s),
@@ -40,8 +46,6 @@ import math
 
 import numpy as np
 
-from link.model import Link
-from link.receiver import Receiver
 from link.scenario import ARCHS, BilateralScenario, task_law  # noqa: F401  (re-exported)
 from experiments import verdict as _verdict
 from master.side import MasterSide
@@ -54,42 +58,11 @@ PEA_FORCE_BOUND_N = _verdict.PEA_FORCE_BOUND_N
 
 
 def run(sc: BilateralScenario) -> dict[str, np.ndarray]:
-    """Run the scenario; return the recorded true signals (one row per tick)."""
-    dt = sc.dt_s
-    task_m = task_law(sc, 0) if sc.arch == "c" else None
-    task_s = task_law(sc, 1) if sc.arch == "c" else None
-    m = MasterSide(sc.master, sc.arch, dt, sc.beta, task_m)
-    s = SlaveSide(sc.slave, sc.arch, dt, sc.alpha, task_s, seed=sc.seed)   # seed: the PEA's sensor noise
-    l_ms = Link(sc.link_params("to_slave"), seed=2 * sc.seed)
-    l_sm = Link(sc.link_params("to_master"), seed=2 * sc.seed + 1)
-    r_s, r_m = Receiver(), Receiver()          # the slave's receiver of master samples, and vice versa
-    n = int(round(sc.duration_s / dt))
-    rec = {k: np.empty(n) for k in ("t", "x_m", "x_s", "f_m", "f_s", "u_m", "u_s", "f_s_hat", "f_m_hat",
-                                    "mode", "age_s", "age_m")}
-    t_a, xm_a, xs_a, fm_a, fs_a = rec["t"], rec["x_m"], rec["x_s"], rec["f_m"], rec["f_s"]
-    um_a, us_a, fsh_a, fmh_a, mode_a = rec["u_m"], rec["u_s"], rec["f_s_hat"], rec["f_m_hat"], rec["mode"]
-    ages, agem = rec["age_s"], rec["age_m"]
-    ms_in, sm_in = [], []
-    for k in range(n):
-        t = k * dt
-        peer_for_s = r_s.receive(l_ms.step(ms_in, k))
-        peer_for_m = r_m.receive(l_sm.step(sm_in, k))
-        # true signals at the start of the tick
-        t_a[k] = t
-        xm_a[k] = m.state.x
-        xs_a[k] = s.state.x
-        fm_a[k] = -m.hand_force_on_device(t)      # force of the master on its environment (the hand)
-        fs_a[k] = s.contact_force(t)
-        out_m = m.step(k, peer_for_m)
-        out_s = s.step(k, peer_for_s)
-        ms_in, sm_in = [out_m], [out_s]
-        um_a[k], us_a[k] = m.u, s.u
-        fsh_a[k], fmh_a[k] = s.f_hat, m.f_hat
-        mode_a[k] = out_s.mode
-        a1, a2 = r_s.age(k), r_m.age(k)
-        ages[k] = -1 if a1 is None else a1
-        agem[k] = -1 if a2 is None else a2
-    return rec
+    """Run the scenario through the node policy (:func:`run_nodes`, as one compiled loop:
+    :func:`experiments.fused.run_nodes_fused`); return the recorded true signals (one row per tick)."""
+    from experiments.fused import run_nodes_fused
+
+    return run_nodes_fused(sc)
 
 
 class _Loopback:
@@ -191,10 +164,10 @@ def run_nodes(sc: BilateralScenario, miss_master: np.ndarray | None = None,
     m, nm = new_master(tm)
     s, ns = new_slave(ts)
     keys = ("t", "x_m", "x_s", "f_m", "f_s", "u_m", "u_s", "mode", "safe_m", "safe_s", "age_m", "age_s",
-            "peer_x_m", "peer_f_m", "peer_x_s", "peer_f_s", "overload_m", "overload_s")
+            "peer_x_m", "peer_f_m", "peer_x_s", "peer_f_s", "overload_m", "overload_s", "f_m_hat", "f_s_hat")
     rec = {k: np.full(n, np.nan) for k in keys}
     (t_a, xm_a, xs_a, fm_a, fs_a, um_a, us_a, mode_a, sm_a, ss_a, am_a, as_a, pxm_a, pfm_a, pxs_a,
-     pfs_a, om_a, os_a) = (rec[k] for k in keys)
+     pfs_a, om_a, os_a, fmh_a, fsh_a) = (rec[k] for k in keys)
     for name, miss in (("miss_master", miss_master), ("miss_slave", miss_slave)):
         if miss is not None and len(miss) < n:
             raise ValueError(f"{name}: {len(miss)} ticks for a run of {n}")
@@ -223,6 +196,7 @@ def run_nodes(sc: BilateralScenario, miss_master: np.ndarray | None = None,
             fm_a[k] = -m.hand_force_on_device(t)
             nm.hold_step(k) if miss_m[k] else nm.step(k)
             um_a[k] = m.u
+            fmh_a[k] = m.f_hat
             om_a[k] = nm.overload
             sm_a[k] = nm.safe
             am_a[k] = -1 if nm.last_arrival_tick is None else k - nm.last_arrival_tick
@@ -232,6 +206,7 @@ def run_nodes(sc: BilateralScenario, miss_master: np.ndarray | None = None,
             fs_a[k] = s.contact_force(t)
             ns.hold_step(k) if miss_s[k] else ns.step(k)
             us_a[k] = s.u
+            fsh_a[k] = s.f_hat
             os_a[k] = ns.overload
             mode_a[k] = 3 if ns.safe else getattr(getattr(s, "law_state", None), "mode", 0)
             ss_a[k] = ns.safe

@@ -20,7 +20,9 @@ outgoing sample is handed to its N-1 outgoing links at tick k+1. Deterministic f
 numbers are the only randomness; link (i -> j) is seeded ``seed * N (N-1) + index`` with ``index`` counting
 the ordered pairs (0,1), (0,2), ..., (1,0), ..., so that for N = 2 the seeds are those of
 :func:`experiments.lockstep.run` (``2 seed`` master -> slave, ``2 seed + 1`` back) and a two-peer run here is
-bit-identical to the lockstep runner's architecture "c" (tested).
+the lockstep runner's architecture "c" (tested: bit for bit until the operator moves, then within 1e-7 of each
+signal's peak; the lockstep runner is the node policy, whose slave is held in place before its first master
+sample, where this runner gives the law no sample).
 
 Metrics (:func:`metrics`, true signals, SI units; forces on each peer's environment, F_0 on the hand):
 ``rms_position_error_<i>`` / ``max_position_error_<i>`` (x_i - alpha_i x_0) per slave, ``rms_force_balance_error``

@@ -39,7 +39,8 @@ After an overrun (the clock reports more than one elapsed tick) the missed ticks
 input (``side.hold_step``), as a real plant would move, and the control resumes at the current tick.
 
 The peer's ``sent_tick`` is in the peer's own tick count; the node re-expresses the age of the data on its
-own clock as ticks since arrival plus the inline delay plus one tick, which is what the task law needs.
+own clock as ticks since arrival, plus the inline link's hold (its delay and the one tick its model adds), plus
+one tick of transport, which is what the task law needs: the data's true age wherever the sides share tick 0.
 """
 
 from __future__ import annotations
@@ -238,7 +239,9 @@ class Node:
         if has_link:
             self._lstate = init_state(link_in, seed=seed, n_int=K.P_LEN, n_float=K.Q_LEN,
                                       ls=ni[o_ls:o_ls + K.LK_LEN], lf=nf[K.F_O_LF:K.F_O_LF + K.LF_LEN])
-        self.link_delay_ticks = link_in.delay_ticks if has_link else 0
+        # the inline link model holds a frame for its delay plus one tick (a 0 ms link delivers what it is fed at
+        # tick j at j + 1: link.model), and that tick is part of the data's age too
+        self.link_delay_ticks = link_in.delay_ticks + 1 if has_link else 0
         ni[K.N_LDELAY] = self.link_delay_ticks
         if has_link:                           # the outage windows, in the node's state (a node's link is fixed)
             o = offsets[K.N_O_OW]

@@ -102,8 +102,15 @@ def test_stable_at_five_ms(five_ms):
     assert np.max(np.abs(rec["u"][:, 1:])) < 0.9 * sc.slaves[0].plant.current_limit_a   # no saturated split
 
 
-def test_two_peers_reproduce_the_lockstep_runner_exactly():
-    """N = 2 through this runner is the two-peer runner's architecture c, bit for bit, under delay and loss."""
+def test_two_peers_reproduce_the_lockstep_runner():
+    """N = 2 through this runner is the two-peer runner's architecture c under delay and loss: bit for bit until
+    the operator moves (1 s), then within 1e-7 of each signal's peak.
+
+    Not bit for bit throughout since the two-peer runner is the node policy (experiments.lockstep): before the
+    slave's first master sample its node holds it in place (a sample at its own position, force 0) where this
+    runner gives the task law no sample. That changes the law's state in its last bits at ticks 0-1 and, once
+    the peers move, the runs part by <= 3e-8 of the peak (measured: f_s 3.0e-8, x_s 1.7e-9, the rest <= 1e-13).
+    A real difference in a law, plant or link gives 1e-4 or more."""
     lp = LinkParams(delay_ms=5.0, loss_prob=0.1)
     b = BilateralScenario(arch="c", duration_s=4.5, to_slave=lp, to_master=lp, seed=3)
     slave = SlaveSpec(wall=b.slave.wall, damping_estimate=b.task_damping_estimate)
@@ -112,9 +119,12 @@ def test_two_peers_reproduce_the_lockstep_runner_exactly():
                               link=lp, duration_s=4.5, seed=3)
     ref, got = lockstep_run(b), run(sc)
     assert np.max(ref["f_s"]) > 0.02                       # the run reaches the wall
+    still = int(round(1.0 / b.dt_s))                       # the hand's intent starts moving at 1 s
     for name, col, i in (("x_m", "x", 0), ("x_s", "x", 1), ("f_m", "f", 0), ("f_s", "f", 1),
                          ("u_m", "u", 0), ("u_s", "u", 1), ("f_m_hat", "f_hat", 0), ("f_s_hat", "f_hat", 1)):
-        assert np.array_equal(ref[name], got[col][:, i]), name
+        r, g = ref[name], got[col][:, i]
+        assert np.array_equal(r[:still], g[:still]), name
+        assert np.max(np.abs(r - g)) <= 1e-7 * np.max(np.abs(r)), name
 
 
 def test_same_seed_bit_identical_other_seed_differs():
