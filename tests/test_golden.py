@@ -16,14 +16,13 @@ import pytest
 
 from experiments import golden
 
-_SPLIT = ("the wall-crossing split step's exp(A tau) is computed in the compiled plant kernel (a balanced Pade-13 "
-          "scaling and squaring, common/plants.py expm_small) instead of scipy's expm, which compiled code cannot "
-          "call: it agrees with scipy to ~1.6e-15 relative; on crossing ticks x_s differs by <= 1.9e-15 absolute, "
-          "small forces by <= 2.6e-11 relative; every quantised signal (encoder readings, modes, safe and overload "
-          "flags, ages) stays bit-identical")
-#: cases compared to experiments.golden.REL_TOL relative instead of bit for bit (name -> why)
-REL_TOL_CASES: dict[str, str] = {c: _SPLIT for c in ("arch_a", "arch_b", "arch_c", "pea_b", "multilateral",
-                                                     "miss_b")}
+#: cases compared to experiments.golden.REL_TOL relative instead of bit for bit (name -> why). Empty since the
+#: re-recording at the commit that put lockstep runs on the node policy (and counted the inline link's own tick
+#: in the data age, which moved arch_c): until then six cases were compared at 1e-9, because the first compiled
+#: core's wall-crossing split step (its own exp(A tau), common/plants.py expm_small, within ~1.6e-15 of scipy's)
+#: moved small forces by <= 2.6e-11 relative against the traces of the Python core. Against those traces, that
+#: commit changed arch_c only (the other seven stayed within 1e-9, measured before re-recording).
+REL_TOL_CASES: dict[str, str] = {}
 
 
 def _t(stored: dict, i: int) -> str:
