@@ -38,9 +38,11 @@ Key expressions (session ``S``): ``teleop/S/master/state`` and ``teleop/S/slave/
 echoed back to the tool as its acknowledgement). No other identity may stop the sides: a same-CA intruder
 cannot even do that. ``teleop/S/hello/<role>`` and ``teleop/S/hello-raw/<role>`` carry the start handshake
 (its epochs and clock readings, not signed: the TLS identity and these rules say who sent them; a wrong tick 0
-from a peer holding a side's certificate is beyond this profile's adversary). The liveliness tokens
-(``teleop/S/alive/<role>``) are not granted: under this profile a side's "no relay seen" hint and
-``python -m link.health`` cannot see them.
+from a peer holding a side's certificate is beyond this profile's adversary). The relay's liveliness token
+(``teleop/S/alive/link``) is granted to the sides (``LIVELINESS``: they ask for it when their handshake finds no
+peer in relay placement, to say whether the relay is up); the sides' own tokens are granted to nobody, so
+``python -m link.health`` (compose's health check, which runs without a certificate) does not work under this
+profile.
 """
 
 from __future__ import annotations
@@ -82,6 +84,12 @@ PUBLICATIONS = (
     ("hello/master", "link", "slave"),
     ("hello-raw/slave", "slave", "link"),
     ("hello/slave", "link", "master"),
+)
+#: (key suffix, declaring role, observing role): every liveliness token the profile lets a peer see (declared
+#: by the first role; the second may receive its declaration, ask for it and get the answer).
+LIVELINESS = (
+    ("alive/link", "link", "master"),        # link.handshake.relay_presence: "the relay is up" / "no relay seen"
+    ("alive/link", "link", "slave"),
 )
 #: (key suffix, querying role, answering role): every query the profile allows.
 QUERIES = (
@@ -258,7 +266,8 @@ def check_endpoints(listen, connect, profile: SecureProfile | None = None, where
                                   f"refuse it. Make the certificates with 'teleop pki init DIR --force --host {h}'")
 
 
-def access_rules(role: str, session: str, *, publications=PUBLICATIONS, queries=QUERIES) -> dict:
+def access_rules(role: str, session: str, *, publications=PUBLICATIONS, queries=QUERIES,
+                 liveliness=LIVELINESS) -> dict:
     """The ``access_control`` section for ``role``'s session: default deny; per peer role, what it may do."""
     from link.transport import keys
 
@@ -289,6 +298,18 @@ def access_rules(role: str, session: str, *, publications=PUBLICATIONS, queries=
             allow(querier, "ingress", "query", key)
             allow(querier, "egress", "reply", key)
             allow(querier, "egress", "declare_queryable", key)
+    for suffix, declarer, observer in liveliness:
+        key = base + suffix
+        if role == declarer:
+            allow(observer, "egress", "liveliness_token", key)
+            allow(observer, "ingress", "liveliness_query", key)
+            allow(observer, "ingress", "declare_liveliness_subscriber", key)
+            allow(observer, "egress", "reply", key)
+        if role == observer:
+            allow(declarer, "ingress", "liveliness_token", key)
+            allow(declarer, "egress", "liveliness_query", key)
+            allow(declarer, "egress", "declare_liveliness_subscriber", key)
+            allow(declarer, "ingress", "reply", key)
     rules, subjects, policies = [], [], []
     for peer in sorted(grants):
         subjects.append({"id": f"cn_{peer}", "cert_common_names": [peer], "link_protocols": ["tls"]})

@@ -275,3 +275,51 @@ def test_secure_relay_forwards_and_answers_control_queries_only_from_the_operato
     assert "(secure)" in (tmp_path / "relay.log").read_text()
     assert ss["messages_received"] >= 0.3 * ms["messages_sent"] and ss["messages_rejected"] == 0
     assert ms["messages_received"] >= 0.3 * ss["messages_sent"] and ms["messages_rejected"] == 0
+
+
+# ------------------------------------------------------------------------------- liveliness under the profile
+@pytest.mark.parametrize("granted", [True, False])
+def test_sides_see_the_relays_liveliness_token_only_where_granted(secure_dir, granted):
+    """In relay placement a side whose handshake hears no peer asks whether the relay is up (its liveliness
+    token, link.handshake.relay_presence). Under the profile's default deny that question needs its grant:
+    with it, a side's session (the master's certificate) sees the relay's token through mutual TLS; with the
+    same profile minus the liveliness grants (the negative control) it does not, which is what the sides
+    printed before ("no relay seen" beside a running relay)."""
+    import zenoh
+
+    from link import secure
+    from link.handshake import alive_key, declare_alive, relay_presence
+    from link.transport import ZenohEndpointConfig, build_zenoh_config
+
+    session = "liv" + uuid.uuid4().hex[:8]
+    ep = f"tls/127.0.0.1:{ph.free_port()}"
+    lv = secure.LIVELINESS if granted else ()
+
+    def settings(role):
+        s = secure.zenoh_settings(secure.load_profile(secure_dir, role), session)
+        s["access_control"] = secure.access_rules(role, session, liveliness=lv)
+        return s
+
+    zl, _ = build_zenoh_config(ZenohEndpointConfig(listen=(ep,)), settings("link"))
+    zm, _ = build_zenoh_config(ZenohEndpointConfig(connect=(ep,)), settings("master"))
+    relay = zenoh.open(zl)
+    side = None
+    try:
+        token = declare_alive(relay, alive_key(session, "link"))
+        assert token is not None
+        side = zenoh.open(zm)
+        t_end = time.monotonic() + 10.0
+        while not list(side.info.peers_zid()) and time.monotonic() < t_end:
+            time.sleep(0.05)
+        assert list(side.info.peers_zid()), "the master's certificate should connect to the relay"
+        said = relay_presence(side, session, timeout_s=1.0)
+        if granted:     # the token's declaration may take a moment to reach the side
+            while said != "the relay is up" and time.monotonic() < t_end:
+                said = relay_presence(side, session, timeout_s=1.0)
+            assert said == "the relay is up"
+        else:
+            assert said.startswith("no relay seen"), said
+    finally:
+        if side is not None:
+            side.close()
+        relay.close()
