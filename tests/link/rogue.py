@@ -7,7 +7,10 @@
     slave's input key ``teleop/S/master/state`` at ``--rate-hz``, and subscribes to the slave's output
     ``teleop/S/slave/state``. It prints one JSON line: ``connected`` (a peer session was ever established),
     ``matched`` (a subscriber on the input key was ever visible: the rogue "sees the subscription"),
-    ``sent`` (frames handed to Zenoh), ``watched`` (slave frames it received). KIND (the TLS material is
+    ``sent`` (frames handed to Zenoh), ``watched`` (slave frames it received), ``connect_wait_s`` (how long it
+    waited for a session before the attack's clock started: ``--connect-wait-s``, at most; a loaded machine
+    can take seconds to complete a TLS session, and a rogue that attacks before it is connected tests
+    nothing). KIND (the TLS material is
     given with ``--ca``, ``--cert``, ``--key``):
 
     * ``plain``: plain TCP to the TLS port (``--connect tcp/...``), no TLS at all;
@@ -82,9 +85,13 @@ def attack(a) -> dict:
     try:
         pub = s.declare_publisher(k.master)
         sub = s.declare_subscriber(k.slave, on_sample)
+        t_wait_end = time.monotonic() + a.connect_wait_s
+        while time.monotonic() < t_wait_end and not (list(s.info.peers_zid()) or list(s.info.routers_zid())):
+            time.sleep(0.02)
+        report["connect_wait_s"] = round(time.monotonic() - t_open, 3)
         epoch = time.time_ns() & ((1 << 62) - 1)
         period = 1.0 / a.rate_hz
-        t_end = t_open + a.duration_s
+        t_end = time.monotonic() + a.duration_s
         nxt = time.monotonic()
         seq = 0
         while time.monotonic() < t_end:
@@ -182,6 +189,8 @@ def main(argv=None) -> int:
     pa.add_argument("--sign-key", help="file with the HMAC key to sign with (default: a random key)")
     pa.add_argument("--rate-hz", type=float, default=500.0)
     pa.add_argument("--duration-s", type=float, default=3.0)
+    pa.add_argument("--connect-wait-s", type=float, default=0.0,
+                    help="wait up to this long for a session before the attack starts (default 0)")
     pv = sub.add_parser("victim")
     pv.add_argument("--listen", required=True)
     pv.add_argument("--session", required=True)

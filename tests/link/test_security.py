@@ -40,6 +40,11 @@ pytestmark = pytest.mark.slow
 
 ROGUE = Path(__file__).resolve().parent / "rogue.py"
 ATTACK_S = 2.0
+#: each rogue waits up to this long for a session before its attack's clock starts: beside the load harness
+#: the same-CA intruder's TLS session took longer than the whole 2 s attack, so it "never connected" and the
+#: test's precondition failed; the rogues that cannot connect wait it out (the test takes that much longer),
+#: which only gives them more time to get in
+CONNECT_WAIT_S = 8.0
 RATE_HZ = 500.0
 
 
@@ -74,7 +79,8 @@ def procs(tmp_path):
 def _rogue_args(kind: str, port: int, session: str, d: Path, *, tcp: bool = False) -> list[str]:
     proto = "tcp" if kind == "plain" or tcp else "tls"
     a = [sys.executable, str(ROGUE), "attack", "--kind", kind, "--connect", f"{proto}/127.0.0.1:{port}",
-         "--session", session, "--rate-hz", repr(RATE_HZ), "--duration-s", repr(ATTACK_S)]
+         "--session", session, "--rate-hz", repr(RATE_HZ), "--duration-s", repr(ATTACK_S),
+         "--connect-wait-s", repr(CONNECT_WAIT_S)]
     if kind != "plain":
         a += ["--ca", str(d / "ca.pem")]
     cert = {"otherca": d / "rogue" / "otherca", "intruder": d / "rogue" / "intruder", "forger": d / "link"}.get(kind)
