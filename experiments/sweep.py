@@ -1,9 +1,19 @@
 """The in-process delay sweep: one lockstep bilateral run (:mod:`experiments.lockstep`) per grid point.
 
-Grid: architecture x one-way delay x Bernoulli loss.  Each point is the base scenario with ``arch`` set and,
-on BOTH link directions (``to_slave`` and ``to_master``), ``delay_ms`` (one-way, each direction, so the
-round trip is twice it) and ``loss_prob`` set, and with its own seed (:func:`point_seed`).  Every run is
-scored by :func:`experiments.lockstep.metrics`, whatever keys it returns.
+Grid: architecture x one-way delay x Bernoulli loss (x any ``--vary`` dimensions).  Each point is the base
+scenario with ``arch`` set and, on BOTH link directions (``to_slave`` and ``to_master``), ``delay_ms``
+(one-way, each direction, so the round trip is twice it) and ``loss_prob`` set, and with its own seed
+(:func:`point_seed`).  Every run goes through the node policy the real processes run (watchdog, safe state,
+soft start, ``exchange_every``: :func:`experiments.fused.run_nodes_fused`) and is scored by
+:func:`experiments.lockstep.metrics`, whatever keys it returns.
+
+More dimensions (``--vary KEY=V1,V2``, :func:`parse_vary`): any scenario key (``master.hand.stiffness``,
+``slave.wall.stiffness``, ``node.exchange_every``), ``link.FIELD`` on both directions (``link.jitter_ms``), and
+missed ticks injected into both sides' loops (``miss.fraction``, ``miss.run_ms``: each side its own
+:func:`experiments.lockstep.miss_pattern`, seeded from the point's seed; a missed tick is handled as the
+processes handle an overrun, the plant integrated on the held input). Every combination is a point; each key
+is a column of the results after ``loss``, and the report's boundary tables and plots get one row or line per
+combination.
 
 Seeds
     ``seed = int.from_bytes(blake2b(f"{base_seed}|{arch}|{float(delay_ms)!r}|{float(loss)!r}",
@@ -102,11 +112,111 @@ _SEED_MOD = 2 ** 31
 # grid
 
 
-def point_seed(base_seed: int, arch: str, delay_ms: float, loss: float) -> int:
-    """The seed of one grid point (see the module docstring): blake2b of the base seed and the point."""
+def point_seed(base_seed: int, arch: str, delay_ms: float, loss: float, case: tuple = ()) -> int:
+    """The seed of one grid point (see the module docstring): blake2b of the base seed and the point; the
+    values of the ``--vary`` dimensions (``case``: ``((key, value text), ...)``) join the text when there are
+    any, so a grid without them keeps its seeds."""
     text = f"{int(base_seed)}|{arch}|{float(delay_ms)!r}|{float(loss)!r}"
+    for key, raw in case:
+        text += f"|{key}={raw}"
     digest = hashlib.blake2b(text.encode(), digest_size=8).digest()
     return int.from_bytes(digest, "big") % _SEED_MOD
+
+
+# ---- the dimensions beyond arch x delay x loss (--vary KEY=V1,V2,...)
+
+#: pseudo-keys of --vary that are not scenario keys: missed ticks injected into both sides' loops, handled as
+#: the real processes handle overruns (the node integrates the plant on the held input: ``Node.hold_step``)
+MISS_KEYS = {
+    "miss.fraction": "fraction of each side's ticks missed (0 to 0.5; each side its own random pattern)",
+    "miss.run_ms": "longest run of consecutive missed ticks, ms (runs uniformly 1 tick to this; default 0.1: single)",
+}
+#: ``link.FIELD`` sets FIELD on both link directions (as the grid's delay and loss do)
+LINK_PREFIX = "link."
+
+
+def value_of(raw: str) -> Any:
+    """A --vary value's text as the value results.json shows (TOML; a bare word stays text)."""
+    import tomllib
+
+    try:
+        return tomllib.loads("v = " + raw)["v"]
+    except tomllib.TOMLDecodeError:
+        return raw
+
+
+def parse_vary(items: Iterable[str]) -> list[tuple[str, tuple[str, ...]]]:
+    """``["KEY=V1,V2", ...]`` -> ``[(KEY, ("V1", "V2")), ...]`` (values kept as text, parsed as TOML later).
+
+    Raises :class:`ConfigError` for a malformed item, an empty list, a key given twice, or a key the grid
+    already sets (arch, seed, delay_ms, loss_prob)."""
+    out: list[tuple[str, tuple[str, ...]]] = []
+    for item in items:
+        if not isinstance(item, str) or "=" not in item:
+            raise ConfigError(f"--vary {item!r}: expected KEY=V1,V2,... (e.g. master.hand.stiffness=0.05,0.5,2)")
+        key, _, rest = item.partition("=")
+        key = key.strip()
+        vals = tuple(v.strip() for v in rest.split(",")) if rest.strip() else ()
+        if not key or not vals or any(v == "" for v in vals):
+            raise ConfigError(f"--vary {item!r}: needs a key and at least one value, comma-separated")
+        leaf = key.rsplit(".", 1)[-1]
+        if key in ("arch", "seed") or (leaf in ("delay_ms", "loss_prob") and
+                                       key.split(".", 1)[0] in ("to_slave", "to_master", "link")):
+            raise ConfigError(f"--vary {key}: the grid sets it itself (--arch, --delay-ms, --loss; seeds per point)")
+        if any(k == key for k, _ in out):
+            raise ConfigError(f"--vary {key}: given twice; put all its values in one list")
+        out.append((key, tuple(_distinct(vals))))
+    return out
+
+
+def _cases(vary: Sequence[tuple[str, Sequence[str]]]) -> list[tuple]:
+    """Every combination of the --vary values, first dimension slowest: ``[((key, raw), ...), ...]``."""
+    import itertools
+
+    keys = [k for k, _ in vary]
+    return [tuple(zip(keys, combo)) for combo in itertools.product(*[list(v) for _, v in vary])]
+
+
+def case_label(case: tuple) -> str:
+    """``key=value, key=value`` (empty for no --vary)."""
+    return ", ".join(f"{k}={raw}" for k, raw in case)
+
+
+def miss_fraction_of(case: tuple) -> tuple[float, float]:
+    """``(fraction, longest run in ms)`` of a case's missed-tick pseudo-keys ((0, 0.1) without them);
+    :class:`ConfigError` for a value out of range."""
+    d = dict(case)
+    frac, run_ms = 0.0, 0.1
+    for key, lo, hi in (("miss.fraction", 0.0, 0.5), ("miss.run_ms", 0.1, 50.0)):
+        if key not in d:
+            continue
+        v = value_of(d[key])
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or not lo <= v <= hi:
+            raise ConfigError(f"{key}: {d[key]!r} is not a number in [{lo:g}, {hi:g}]")
+        if key == "miss.fraction":
+            frac = float(v)
+        else:
+            run_ms = float(v)
+    return frac, run_ms
+
+
+def apply_case(base: BilateralScenario, case: tuple) -> BilateralScenario:
+    """``base`` with a case's scenario keys set (``link.FIELD`` on both directions; the miss pseudo-keys are
+    left to the run). :class:`ConfigError` names the key."""
+    from common.config import apply_overrides
+
+    items = []
+    for key, raw in case:
+        if key in MISS_KEYS:
+            continue
+        if key.startswith("miss."):
+            raise ConfigError(f"--vary {key}: not a missed-tick key; choose from {', '.join(MISS_KEYS)}")
+        if key.startswith(LINK_PREFIX):
+            leaf = key[len(LINK_PREFIX):]
+            items += [f"to_slave.{leaf}={raw}", f"to_master.{leaf}={raw}"]
+        else:
+            items.append(f"{key}={raw}")
+    return apply_overrides(base, items) if items else base
 
 
 def _distinct(values: Iterable[Any]) -> list[Any]:
@@ -118,9 +228,10 @@ def _distinct(values: Iterable[Any]) -> list[Any]:
 
 
 def grid_points(base: BilateralScenario, archs: Sequence[str], delays_ms: Sequence[float],
-                losses: Sequence[float]) -> list[tuple[str, float, float, int]]:
-    """The distinct grid points ``(arch, delay_ms, loss, seed)``: archs in the given order, delays and losses
-    ascending.  Raises :class:`ConfigError` for an unknown architecture or an empty axis."""
+                losses: Sequence[float], vary: Sequence[tuple[str, Sequence[str]]] = ()) -> list[tuple]:
+    """The distinct grid points ``(arch, delay_ms, loss, case, seed)``: archs in the given order, delays and
+    losses ascending, the ``vary`` cases (:func:`parse_vary`) in their order, innermost.  Raises
+    :class:`ConfigError` for an unknown architecture or an empty axis."""
     archs = _distinct(str(a) for a in archs)
     bad = [a for a in archs if a not in ARCHS]
     if bad:
@@ -130,8 +241,10 @@ def grid_points(base: BilateralScenario, archs: Sequence[str], delays_ms: Sequen
     for name, axis in (("arch", archs), ("delay_ms", delays), ("loss", loss_v)):
         if not axis:
             raise ConfigError(f"{name}: the sweep needs at least one value")
-    pts = [(a, d, x, point_seed(base.seed, a, d, x)) for a in archs for d in delays for x in loss_v]
-    seeds = [p[3] for p in pts]
+    cases = _cases(vary)
+    pts = [(a, d, x, c, point_seed(base.seed, a, d, x, c)) for a in archs for d in delays for x in loss_v
+           for c in cases]
+    seeds = [p[4] for p in pts]
     if len(set(seeds)) != len(seeds):  # ~1e-6 for 81 points; never silently reuse a seed
         raise ConfigError(f"seed: the derived seeds of two grid points collide for base seed {base.seed}; "
                           f"choose another seed")
@@ -139,12 +252,12 @@ def grid_points(base: BilateralScenario, archs: Sequence[str], delays_ms: Sequen
 
 
 def check_grid(base: BilateralScenario, archs: Sequence[str], delays_ms: Sequence[float],
-               losses: Sequence[float]) -> list[tuple[str, float, float, int]]:
+               losses: Sequence[float], vary: Sequence[tuple[str, Sequence[str]]] = ()) -> list[tuple]:
     """:func:`grid_points`, after checking that every point is a valid scenario (:class:`ConfigError`
     naming the point and the key otherwise), so that a bad grid fails before anything runs.
 
     The axes are independent fields, so each value is checked once (not every combination)."""
-    pts = grid_points(base, archs, delays_ms, losses)
+    pts = grid_points(base, archs, delays_ms, losses, vary)
     checks = [(f"arch={a}", {"arch": a}, {}) for a in _distinct(p[0] for p in pts)]
     checks += [(f"delay_ms={d:g}", {}, {"delay_ms": d}) for d in _distinct(p[1] for p in pts)]
     checks += [(f"loss={x:g}", {}, {"loss_prob": x}) for x in _distinct(p[2] for p in pts)]
@@ -153,6 +266,13 @@ def check_grid(base: BilateralScenario, archs: Sequence[str], delays_ms: Sequenc
             _replace(base, top, link)
         except ConfigError as e:
             raise ConfigError(f"grid value {what}: {e}") from None
+    for key, vals in vary:
+        for raw in vals:
+            try:
+                apply_case(base, ((key, raw),))
+                miss_fraction_of(((key, raw),))
+            except ConfigError as e:
+                raise ConfigError(f"--vary {key}={raw}: {e}") from None
     return pts
 
 
@@ -176,23 +296,40 @@ def _replace(base: BilateralScenario, top: dict, link: dict) -> BilateralScenari
 
 
 def point_scenario(base: BilateralScenario, arch: str, delay_ms: float, loss: float,
-                   seed: int | None = None) -> BilateralScenario:
-    """``base`` with ``arch``, both directions' ``delay_ms`` and ``loss_prob``, and the point's seed."""
+                   seed: int | None = None, case: tuple = ()) -> BilateralScenario:
+    """``base`` with a case's --vary keys, then ``arch``, both directions' ``delay_ms`` and ``loss_prob``, and
+    the point's seed."""
     if seed is None:
-        seed = point_seed(base.seed, arch, delay_ms, loss)
-    return _replace(base, {"arch": arch, "seed": int(seed)},
+        seed = point_seed(base.seed, arch, delay_ms, loss, case)
+    return _replace(apply_case(base, case), {"arch": arch, "seed": int(seed)},
                     {"delay_ms": float(delay_ms), "loss_prob": float(loss)})
+
+
+def point_misses(sc: BilateralScenario, case: tuple) -> tuple[Any, Any]:
+    """The missed-tick patterns ``(master, slave)`` of a case (None, None without ``miss.fraction``): each side
+    its own pattern (:func:`experiments.lockstep.miss_pattern`), seeded from the point's seed."""
+    frac, run_ms = miss_fraction_of(case)
+    if frac <= 0.0:
+        return None, None
+    from experiments.lockstep import miss_pattern
+
+    n = int(round(sc.duration_s / sc.dt_s))
+    longest = max(1, int(round(run_ms * 1e-3 / sc.dt_s)))
+    return (miss_pattern(n, frac, (1, longest), seed=2 * sc.seed + 101),
+            miss_pattern(n, frac, (1, longest), seed=2 * sc.seed + 102))
 
 
 # ----------------------------------------------------------------------------------------------------
 # one run (in a worker or in-process)
 
 
-def _simulate(sc: BilateralScenario) -> tuple[dict, dict]:
-    """Run one scenario and score it: ``(metrics, units)``.  Tests replace it to inject failures."""
+def _simulate(sc: BilateralScenario, miss_master=None, miss_slave=None) -> tuple[dict, dict]:
+    """Run one scenario through the node policy and score it: ``(metrics, units)``.  Tests replace it to
+    inject failures."""
     from experiments import lockstep
+    from experiments.fused import run_nodes_fused
 
-    return lockstep.metrics(sc, lockstep.run(sc))
+    return lockstep.metrics(sc, run_nodes_fused(sc, miss_master, miss_slave))
 
 
 def _plain(v: Any) -> Any:
@@ -218,16 +355,18 @@ def _init_worker(base: BilateralScenario) -> None:
     _base = base
 
 
-def _run_point(task: tuple[int, str, float, float, int]) -> tuple[int, dict, dict]:
-    """One grid point -> ``(index, record, units)``; never raises for a failing run."""
-    i, arch, delay, loss, seed = task
+def _run_point(task: tuple) -> tuple[int, dict, dict]:
+    """One grid point ``(index, arch, delay_ms, loss, case, seed)`` -> ``(index, record, units)``; never raises
+    for a failing run."""
+    i, arch, delay, loss, case, seed = task
     base = _base
     t0 = time.perf_counter()
     units: dict = {}
     rec: dict[str, Any] = {}
     try:
-        sc = point_scenario(base, arch, delay, loss, seed)
-        m, units = _simulate(sc)
+        sc = point_scenario(base, arch, delay, loss, seed, case)
+        mm, ms = point_misses(sc, case)
+        m, units = _simulate(sc, mm, ms) if mm is not None else _simulate(sc)
         rec.update({str(k): _plain(v) for k, v in m.items()})
         rec["error"] = None
     except Exception as e:  # noqa: BLE001 -- a failing run is a result, not the end of the sweep
@@ -395,10 +534,12 @@ def _records(base: BilateralScenario, pts: list[tuple], results: dict[int, tuple
     ok_first = [k for i in range(len(pts)) if results[i][0].get("error") is None for k in results[i][0]]
     ordered = _distinct([k for k in ok_first if k not in TAIL_COLUMNS] + metric_keys)
     recs = []
-    for i, (arch, delay, loss, seed) in enumerate(pts):
+    for i, (arch, delay, loss, case, seed) in enumerate(pts):
         rec, _ = results[i]
-        row: dict[str, Any] = {"arch": arch, "delay_ms": delay, "loss": loss,
-                               "duration_s": base.duration_s, "seed": seed}
+        row: dict[str, Any] = {"arch": arch, "delay_ms": delay, "loss": loss}
+        for key, raw in case:                 # the --vary dimensions, each a column named by its key
+            row[key] = value_of(raw)
+        row.update({"duration_s": base.duration_s, "seed": seed})
         for k in ordered:
             if k in POINT_COLUMNS:
                 continue
@@ -412,10 +553,12 @@ def _records(base: BilateralScenario, pts: list[tuple], results: dict[int, tuple
 def run_sweep(base: BilateralScenario, archs: Sequence[str] = DEFAULT_ARCHS,
               delays_ms: Sequence[float] = DEFAULT_DELAYS_MS, losses: Sequence[float] = DEFAULT_LOSSES,
               workers: int | None = None, out_dir: str | os.PathLike | None = None,
-              progress: bool = True, *, plots: bool = True) -> list[dict]:
+              progress: bool = True, *, plots: bool = True,
+              vary: Sequence[tuple[str, Sequence[str]]] = ()) -> list[dict]:
     """Run the grid and return one JSON-ready record per distinct point, in grid order (arch, then delay,
-    then loss).  With ``out_dir`` the run folder is written too (see :func:`write_outputs`; ``plots=False``
-    leaves out the PNGs, which take about as long as a few short runs).
+    then loss, then the ``vary`` cases: :func:`parse_vary`).  With ``out_dir`` the run folder is written too
+    (see :func:`write_outputs`; ``plots=False`` leaves out the PNGs, which take about as long as a few short
+    runs).
 
     ``workers`` defaults to the number of CPUs; 1 runs in this process.  Raises :class:`ConfigError` if a
     grid point is not a valid scenario (checked for all points before anything runs); a run that fails
@@ -426,13 +569,14 @@ def run_sweep(base: BilateralScenario, archs: Sequence[str] = DEFAULT_ARCHS,
     if int(workers) != workers or workers < 1:
         raise ConfigError(f"workers: must be an integer >= 1, got {workers!r}")
     workers = int(workers)
-    pts = check_grid(base, archs, delays_ms, losses)
+    vary = [(str(k), tuple(str(v) for v in vals)) for k, vals in vary]
+    pts = check_grid(base, archs, delays_ms, losses, vary)
     out = None
     if out_dir is not None:
         from experiments.framework import _prepare_out_dir
 
         out = _prepare_out_dir(out_dir, "sweep")
-    tasks = [(i, a, d, x, s) for i, (a, d, x, s) in enumerate(pts)]
+    tasks = [(i, a, d, x, c, s) for i, (a, d, x, c, s) in enumerate(pts)]
     info: dict[str, Any] = {}
     started = _dt.datetime.now().astimezone()
     bar = Progress(len(tasks), enabled=progress)
@@ -445,16 +589,19 @@ def run_sweep(base: BilateralScenario, archs: Sequence[str] = DEFAULT_ARCHS,
         if out is not None:
             meta = {
                 "grid": {"archs": _distinct(p[0] for p in pts), "delays_ms": _distinct(p[1] for p in pts),
-                         "losses": _distinct(p[2] for p in pts)},
+                         "losses": _distinct(p[2] for p in pts),
+                         **({"vary": [{"key": k, "values": [value_of(v) for v in vals]} for k, vals in vary]}
+                            if vary else {})},
                 "n_runs": len(recs),
                 "n_failed": sum(1 for r in recs if r.get("error")),
                 "workers": min(workers, len(tasks)),
                 "start_method": info.get("start_method"),
                 "base_seed": base.seed,
                 "seed_rule": "seed = int.from_bytes(blake2b(f'{base_seed}|{arch}|{float(delay_ms)!r}|"
-                             "{float(loss)!r}', digest_size=8), 'big') % 2**31",
+                             "{float(loss)!r}' + ''.join(f'|{key}={value text}' for each --vary key), "
+                             "digest_size=8), 'big') % 2**31",
                 "per_point_keys": ["arch", "seed", "to_slave.delay_ms", "to_slave.loss_prob",
-                                   "to_master.delay_ms", "to_master.loss_prob"],
+                                   "to_master.delay_ms", "to_master.loss_prob"] + [k for k, _ in vary],
                 "metrics": metric_keys,
                 "units": units,
                 "started_at": started.isoformat(timespec="milliseconds"),
@@ -551,13 +698,36 @@ def _num(v: float) -> str:
     return f"{v:g}"
 
 
-def boundaries(recs: list[dict]) -> dict[tuple[str, float], dict]:
-    """Per (arch, loss): ``first`` = the smallest delay whose run is not stable (None: stable throughout),
+def vary_keys(recs: list[dict]) -> list[str]:
+    """The --vary dimensions of a sweep's records: their columns between ``loss`` and ``duration_s``."""
+    if not recs:
+        return []
+    cols = list(recs[0])
+    try:
+        return cols[cols.index("loss") + 1:cols.index("duration_s")]
+    except ValueError:
+        return []
+
+
+def case_of(r: dict, keys: Sequence[str]) -> tuple:
+    """A record's --vary case as ``((key, value), ...)`` (values as in results.json)."""
+    return tuple((k, r.get(k)) for k in keys)
+
+
+def _case_text(case: tuple) -> str:
+    return ", ".join(f"{k}={_num(v) if isinstance(v, (int, float)) and not isinstance(v, bool) else v}"
+                     for k, v in case)
+
+
+def boundaries(recs: list[dict]) -> dict[tuple, dict]:
+    """Per (arch, loss, case): ``first`` = the smallest delay whose run is not stable (None: stable throughout),
     ``unstable`` = every delay that is not stable, ``recovered`` = larger delays that are stable again,
-    ``failed`` = delays whose run raised."""
-    out: dict[tuple[str, float], dict] = {}
+    ``failed`` = delays whose run raised. ``case`` is the record's --vary values (:func:`case_of`; ``()``
+    without --vary)."""
+    keys = vary_keys(recs)
+    out: dict[tuple, dict] = {}
     for r in recs:
-        key = (r["arch"], r["loss"])
+        key = (r["arch"], r["loss"], case_of(r, keys))
         b = out.setdefault(key, {"first": None, "unstable": [], "recovered": [], "failed": [], "n": 0,
                                  "n_stable": 0})
         b["n"] += 1
@@ -570,7 +740,7 @@ def boundaries(recs: list[dict]) -> dict[tuple[str, float], dict]:
             if b["first"] is None or r["delay_ms"] < b["first"]:
                 b["first"] = r["delay_ms"]
     for r in recs:
-        b = out[(r["arch"], r["loss"])]
+        b = out[(r["arch"], r["loss"], case_of(r, keys))]
         if b["first"] is not None and r["delay_ms"] > b["first"] and r.get("stable") is True:
             b["recovered"].append(r["delay_ms"])
     return out
@@ -627,9 +797,11 @@ def report_md(base: BilateralScenario, recs: list[dict], meta: dict) -> str:
                f"`scenario.toml`).")
     L.append("")
     delays = ", ".join(_num(d) for d in grid["delays_ms"])
+    vary_txt = "".join(f" x {v['key']} {', '.join(_num(x) if isinstance(x, (int, float)) else str(x) for x in v['values'])}"
+                       for v in grid.get("vary", []))
     L.append(f"Grid: arch {', '.join(grid['archs'])} x one-way delay {delays} ms "
-             f"(each direction) x loss {', '.join(_num(x) for x in grid['losses'])} (each direction) = "
-             f"{meta['n_runs']} runs, each with its own seed (see `sweep.json`: seed_rule).")
+             f"(each direction) x loss {', '.join(_num(x) for x in grid['losses'])} (each direction)"
+             f"{vary_txt} = {meta['n_runs']} runs, each with its own seed (see `sweep.json`: seed_rule).")
     L.append("")
     L.append(f"Took {meta['elapsed_s']:.1f} s on {meta['workers']} worker{'s' if meta['workers'] != 1 else ''} "
              f"({meta.get('start_method')}); {meta.get('n_failed', 0)} run(s) failed.")
@@ -639,13 +811,16 @@ def report_md(base: BilateralScenario, recs: list[dict], meta: dict) -> str:
     L.append("")
     L.append("Smallest one-way delay at which the run is not stable (`stable` false or the run failed), per loss.")
     L.append("")
-    L.append("| arch | " + " | ".join(f"loss {_num(x)}" for x in grid["losses"]) + " |")
-    L.append("|---|" + "---|" * len(grid["losses"]))
+    vk = vary_keys(recs)
+    cases = _distinct(case_of(r, vk) for r in recs)
+    L.append("| arch | " + ("case | " if vk else "") + " | ".join(f"loss {_num(x)}" for x in grid["losses"]) + " |")
+    L.append("|---|" + ("---|" if vk else "") + "---|" * len(grid["losses"]))
     for a in grid["archs"]:
-        L.append(f"| {a} ({ARCH_NAMES.get(a, a)}) | "
-                 + " | ".join(_boundary_text(bd[(a, x)]) for x in grid["losses"]) + " |")
+        for c in cases:
+            L.append(f"| {a} ({ARCH_NAMES.get(a, a)}) | " + (f"{_case_text(c)} | " if vk else "")
+                     + " | ".join(_boundary_text(bd[(a, x, c)]) for x in grid["losses"]) + " |")
     L.append("")
-    by_point = {(r["arch"], r["delay_ms"], r["loss"]): r for r in recs}
+    by_point = {(r["arch"], r["delay_ms"], r["loss"], case_of(r, vk)): r for r in recs}
     heads = []
     for k in key:
         u, _ = _shown_unit(units.get(k))
@@ -653,13 +828,14 @@ def report_md(base: BilateralScenario, recs: list[dict], meta: dict) -> str:
     for a in grid["archs"]:
         L.append(f"## Architecture {a}: {ARCH_NAMES.get(a, a)}")
         L.append("")
-        for x in grid["losses"]:
-            L.append(f"### {a}, loss {_num(x)}: stability boundary {_boundary_text(bd[(a, x)])}")
+        for x, c in [(x, c) for x in grid["losses"] for c in cases]:
+            L.append(f"### {a}, loss {_num(x)}{', ' + _case_text(c) if c else ''}: stability boundary "
+                     f"{_boundary_text(bd[(a, x, c)])}")
             L.append("")
             L.append("| delay [ms] | " + " | ".join(heads) + " |")
             L.append("|---:|" + "---:|" * len(heads))
             for d in grid["delays_ms"]:
-                r = by_point[(a, d, x)]
+                r = by_point[(a, d, x, c)]
                 cells = [_cell(r.get(k), _shown_unit(units.get(k))[1]) for k in key]
                 L.append(f"| {_num(d)} | " + " | ".join(cells) + " |")
             L.append("")
@@ -669,8 +845,9 @@ def report_md(base: BilateralScenario, recs: list[dict], meta: dict) -> str:
         L.append("## Failed runs")
         L.append("")
         for r in failed:
-            L.append(f"- arch {r['arch']}, delay {_num(r['delay_ms'])} ms, loss {_num(r['loss'])}, "
-                     f"seed {r['seed']}: {r['error']}")
+            c = case_of(r, vk)
+            L.append(f"- arch {r['arch']}, delay {_num(r['delay_ms'])} ms, loss {_num(r['loss'])}"
+                     f"{', ' + _case_text(c) if c else ''}, seed {r['seed']}: {r['error']}")
         L.append("")
     if meta.get("plots"):
         L.append("## Plots")
@@ -727,28 +904,34 @@ def _verdict_lines(recs: list[dict], units: dict) -> list[str]:
     L.append("")
     if not bad:
         L.append("Every run is stable.")
+    vk = vary_keys(recs)
     for r in bad:
-        L.append(f"- {r['arch']}, {_num(r['delay_ms'])} ms, loss {_num(r['loss'])}: "
-                 f"{_why_not_stable(r, units) or 'not stable'}")
+        c = case_of(r, vk)
+        L.append(f"- {r['arch']}, {_num(r['delay_ms'])} ms, loss {_num(r['loss'])}"
+                 f"{', ' + _case_text(c) if c else ''}: {_why_not_stable(r, units) or 'not stable'}")
     L.append("")
     return L
 
 
 def summary_table(recs: list[dict]) -> str:
-    """A compact text table: per architecture and loss the stability boundary, and the stable-run count."""
+    """A compact text table: per architecture (and --vary case) and loss the stability boundary, and the
+    stable-run count."""
     bd = boundaries(recs)
+    vk = vary_keys(recs)
     archs = _distinct(r["arch"] for r in recs)
     losses = _distinct(r["loss"] for r in recs)
-    rows = [["arch"] + [f"loss={_num(x)}" for x in losses] + ["stable runs", "failed"]]
+    cases = _distinct(case_of(r, vk) for r in recs)
+    rows = [["arch"] + (["case"] if vk else []) + [f"loss={_num(x)}" for x in losses] + ["stable runs", "failed"]]
     for a in archs:
-        cells = []
-        for x in losses:
-            b = bd[(a, x)]
-            cells.append("-" if b["first"] is None else f"{_num(b['first'])} ms" + ("*" if b["recovered"] else ""))
-        n = sum(bd[(a, x)]["n"] for x in losses)
-        ns = sum(bd[(a, x)]["n_stable"] for x in losses)
-        nf = sum(len(bd[(a, x)]["failed"]) for x in losses)
-        rows.append([a] + cells + [f"{ns}/{n}", str(nf)])
+        for c in cases:
+            cells = []
+            for x in losses:
+                b = bd[(a, x, c)]
+                cells.append("-" if b["first"] is None else f"{_num(b['first'])} ms" + ("*" if b["recovered"] else ""))
+            n = sum(bd[(a, x, c)]["n"] for x in losses)
+            ns = sum(bd[(a, x, c)]["n_stable"] for x in losses)
+            nf = sum(len(bd[(a, x, c)]["failed"]) for x in losses)
+            rows.append([a] + ([_case_text(c)] if vk else []) + cells + [f"{ns}/{n}", str(nf)])
     w = [max(len(r[i]) for r in rows) for i in range(len(rows[0]))]
     lines = ["stability boundary = smallest one-way delay that is not stable (- stable throughout, "
              "* stable again above it):"]
@@ -783,7 +966,9 @@ def _plot_metric(job: tuple[str, str, list[dict], dict]) -> str | None:
     colors = {"a": "tab:blue", "b": "tab:red", "c": "tab:green"}
     styles = ["-", "--", ":", "-."]
     markers = ["o", "s", "^", "D"]
-    by_point = {(r["arch"], r["delay_ms"], r["loss"]): r for r in recs}
+    vk = vary_keys(recs)
+    cases = _distinct(case_of(r, vk) for r in recs)
+    by_point = {(r["arch"], r["delay_ms"], r["loss"], case_of(r, vk)): r for r in recs}
     delays = grid["delays_ms"]
     vals = [r.get(k) for r in recs]
     if not any(isinstance(v, (int, float)) for v in vals):
@@ -793,17 +978,19 @@ def _plot_metric(job: tuple[str, str, list[dict], dict]) -> str | None:
     fig = Figure(figsize=(7.0, 4.2), dpi=figures.DPI)
     ax = fig.add_subplot(1, 1, 1)
     ys_all = []
+    series = [(x, c) for x in grid["losses"] for c in cases]
     for a in grid["archs"]:
-        for j, x in enumerate(grid["losses"]):
+        for j, (x, c) in enumerate(series):
             ys, unstable = [], []
             for d in delays:
-                v = by_point[(a, d, x)].get(k)
+                v = by_point[(a, d, x, c)].get(k)
                 y = float(v) * scale if isinstance(v, (int, float)) else math.nan
                 ys.append(y)
-                unstable.append(by_point[(a, d, x)].get("stable") is not True)
+                unstable.append(by_point[(a, d, x, c)].get("stable") is not True)
             ys_all += [y for y in ys if math.isfinite(y)]
             ax.plot(delays, ys, linestyle=styles[j % len(styles)], marker=markers[j % len(markers)],
-                    markersize=4, color=colors.get(a), label=f"{a}, loss {_num(x)}")
+                    markersize=4, color=colors.get(a),
+                    label=f"{a}, loss {_num(x)}" + (f", {_case_text(c)}" if c else ""))
             xu = [d for d, y, us in zip(delays, ys, unstable) if us and math.isfinite(y)]
             yu = [y for y, us in zip(ys, unstable) if us and math.isfinite(y)]
             if xu:

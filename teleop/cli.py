@@ -353,10 +353,11 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
         base = apply_overrides(base, [f"duration_s={args.duration_s!r}"])
     from experiments.framework import _prepare_out_dir
 
-    sweep.check_grid(base, archs, delays, losses)  # a bad grid fails before the run folder is made
+    vary = sweep.parse_vary(args.vary)
+    sweep.check_grid(base, archs, delays, losses, vary)  # a bad grid fails before the run folder is made
     out = _prepare_out_dir(args.out, "sweep")
     recs = sweep.run_sweep(base, archs, delays, losses, workers=args.workers, out_dir=out,
-                           progress=not args.no_progress)
+                           progress=not args.no_progress, vary=vary)
     meta = json.loads((out / "sweep.json").read_text(encoding="utf-8"))
     n_failed = meta.get("n_failed", 0)
     print(f"sweep: {len(recs)} runs of {base.duration_s:g} s in {meta['elapsed_s']:.1f} s on "
@@ -385,6 +386,8 @@ exit status: 0 the sweep ran (whatever the runs gave), 2 usage or configuration 
 examples:
   teleop sweep --out runs/sweep1
   teleop sweep --arch b --delay-ms 0,20,100 --loss 0 --set duration_s=2 --workers 2
+  teleop sweep --arch a,c --delay-ms 0,100 --loss 0 --vary master.hand.stiffness=0.05,0.5,2
+  teleop sweep --arch b --delay-ms 20 --loss 0 --vary miss.fraction=0,0.1,0.3 --vary miss.run_ms=0.1,5
   teleop sweep --keys"""
 
 
@@ -415,6 +418,14 @@ def _add_sweep(sub: argparse._SubParsersAction) -> None:
                         "the scenario.toml of a sweep folder works too). Default: none")
     p.add_argument("--set", dest="overrides", metavar="KEY=VALUE", action="append", default=[],
                    help=_SET_HELP.replace("'teleop scenario keys NAME'", "'teleop sweep --keys'"))
+    p.add_argument("--vary", metavar="KEY=LIST", action="append", default=[],
+                   help="another grid dimension, repeatable: every value of LIST (comma-separated TOML values) "
+                        "for KEY, combined with every other point. KEY is a scenario key (master.hand.stiffness, "
+                        "slave.wall.stiffness, node.exchange_every, ...: 'teleop sweep --keys'), link.FIELD "
+                        "for FIELD on both link directions (link.jitter_ms), or missed ticks injected into both "
+                        "sides' loops and handled as the processes handle overruns: miss.fraction (0..0.5) and "
+                        "miss.run_ms (longest run of consecutive misses, 0.1..50 ms; default 0.1: single ticks). "
+                        "Each KEY is a column of results.json. Default: none")
     p.add_argument("--duration-s", metavar="S", type=float, default=None,
                    help="simulated time of each run in s (same as --set duration_s=S, applied last). "
                         "Default: the scenario's (10 s)")

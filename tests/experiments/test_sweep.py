@@ -129,9 +129,9 @@ def test_seeds_distinct_and_a_point_reruns_alone(cli_run):
     # a point's seed depends on the base seed and the point only, not on the rest of the grid
     alone = sweep.grid_points(short_base(), ["c"], [5.0], [0.2])
     in_grid = next(r["seed"] for r in recs if (r["arch"], r["delay_ms"], r["loss"]) == ("c", 5.0, 0.2))
-    assert [p[3] for p in alone] == [in_grid]
+    assert [p[4] for p in alone] == [in_grid]
     other = dataclasses.replace(short_base(), seed=2)
-    assert not set(seeds) & {p[3] for p in sweep.grid_points(other, ARCHS, DELAYS, LOSSES)}
+    assert not set(seeds) & {p[4] for p in sweep.grid_points(other, ARCHS, DELAYS, LOSSES)}
     # re-run one lossy point by hand, straight through the lockstep runner: the same metrics
     r = next(r for r in recs if r["arch"] == "a" and r["delay_ms"] == 5.0 and r["loss"] == 0.2)
     link = LinkParams(delay_ms=5.0, loss_prob=0.2)
@@ -167,6 +167,15 @@ def test_spawned_workers_give_the_same_results(monkeypatch):
     (["--loss", "1.5"], "1.5"),
     (["--delay-ms", "0,1e6"], "delay_ms"),
     (["--workers", "0"], "--workers"),
+    (["--vary", "master.hand.stiffness"], "KEY=V1,V2"),
+    (["--vary", "master.hand.stiffness="], "at least one value"),
+    (["--vary", "master.hand.stifness=0.1"], "stifness"),
+    (["--vary", "master.hand.stiffness=-1"], "master.hand.stiffness"),
+    (["--vary", "miss.fraction=0.9"], "miss.fraction"),
+    (["--vary", "miss.often=0.1"], "miss.often"),
+    (["--vary", "link.delay_ms=5"], "--delay-ms"),
+    (["--vary", "arch=a"], "--arch"),
+    (["--vary", "node.exchange_every=1", "--vary", "node.exchange_every=2"], "given twice"),
 ])
 def test_bad_arguments_exit_2_naming_them(argv, needle, tmp_path, capsys):
     out = tmp_path / "never"
@@ -275,3 +284,78 @@ def test_cli_default_grid_is_the_modules():
     assert [float(v) for v in args.loss.split(",")] == list(sweep.DEFAULT_LOSSES)
     assert sweep.DEFAULT_DELAYS_MS == (0, 1, 5, 10, 20, 50, 100, 200, 500)
     assert sweep.DEFAULT_LOSSES == (0, 0.1, 0.3)
+
+
+# ------------------------------------------------------------------------------------ --vary dimensions
+VARY = [("master.hand.stiffness", ("0.05", "0.5")), ("miss.fraction", ("0", "0.2")), ("miss.run_ms", ("3",))]
+
+
+@pytest.fixture(scope="module")
+def vary_run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("sweep") / "vary"
+    argv = ["sweep", "--arch", "b", "--delay-ms", "0,5", "--loss", "0", "--workers", "1", "--out", str(out),
+            "--no-progress"]
+    for s_ in SHORT:
+        argv += ["--set", s_]
+    for k, vals in VARY:
+        argv += ["--vary", f"{k}={','.join(vals)}"]
+    buf = io.StringIO()
+    with contextlib.redirect_stdout(buf):
+        code = cli.main(argv)
+    assert code == 0
+    return buf.getvalue(), out
+
+
+def test_vary_adds_a_column_per_key_and_covers_the_product(vary_run):
+    text, out = vary_run
+    recs = _strict_json(out / "results.json")
+    assert len(recs) == 2 * 2 * 2 * 1
+    cols = list(recs[0])
+    assert cols[:6] == ["arch", "delay_ms", "loss", "master.hand.stiffness", "miss.fraction", "miss.run_ms"]
+    got = {(r["delay_ms"], r["master.hand.stiffness"], r["miss.fraction"], r["miss.run_ms"]) for r in recs}
+    assert got == {(d, k, f, 3) for d in (0.0, 5.0) for k in (0.05, 0.5) for f in (0, 0.2)}
+    assert len({r["seed"] for r in recs}) == len(recs)
+    meta = _strict_json(out / "sweep.json")
+    assert meta["grid"]["vary"] == [{"key": "master.hand.stiffness", "values": [0.05, 0.5]},
+                                    {"key": "miss.fraction", "values": [0, 0.2]},
+                                    {"key": "miss.run_ms", "values": [3]}]
+    report = (out / "report.md").read_text(encoding="utf-8")
+    assert "master.hand.stiffness=0.05, miss.fraction=0.2, miss.run_ms=3" in report
+    assert "x master.hand.stiffness 0.05, 0.5" in report
+    assert "master.hand.stiffness=0.5, miss.fraction=0, miss.run_ms=3" in text     # the console table
+
+
+def test_a_varied_point_reruns_alone_through_the_python_node_loop(vary_run):
+    """Oracles outside the sweep: the scenario key set by hand (apply_overrides), the missed ticks as the
+    lockstep Python node loop handles them (experiments.lockstep.run_nodes, not the compiled loop the sweep
+    uses), and metrics() on that: equal to the sweep's record. A stiffness or miss pattern that did not reach
+    the run would show here, since the four cases differ (checked)."""
+    _, out = vary_run
+    recs = _strict_json(out / "results.json")
+    for r in recs:
+        if r["delay_ms"] != 5.0:
+            continue
+        base = apply_overrides(short_base(), [f"master.hand.stiffness={r['master.hand.stiffness']!r}"])
+        link = LinkParams(delay_ms=5.0, loss_prob=0.0)
+        sc = dataclasses.replace(base, arch="b", seed=r["seed"], to_slave=link, to_master=link)
+        n = int(round(sc.duration_s / sc.dt_s))
+        mm = ms = None
+        if r["miss.fraction"]:
+            mm = lockstep.miss_pattern(n, 0.2, (1, 30), seed=2 * r["seed"] + 101)
+            ms = lockstep.miss_pattern(n, 0.2, (1, 30), seed=2 * r["seed"] + 102)
+            assert 0.1 < mm.mean() < 0.3 and mm.any() and not (mm == ms).all()
+        m, _ = lockstep.metrics(sc, lockstep.run_nodes(sc, mm, ms))
+        for k, v in m.items():
+            assert r[k] == (None if isinstance(v, float) and not math.isfinite(v) else v), (r["seed"], k)
+    at5 = [r for r in recs if r["delay_ms"] == 5.0]
+    assert len({(r["rms_position_error"], r["peak_slave_force"]) for r in at5}) == 4
+
+
+def test_without_vary_the_seeds_and_columns_stay_as_before():
+    """A grid without --vary keeps the seed rule of earlier sweeps (results stay comparable)."""
+    import hashlib
+
+    text = "1|b|20.0|0.1"
+    want = int.from_bytes(hashlib.blake2b(text.encode(), digest_size=8).digest(), "big") % 2 ** 31
+    assert sweep.point_seed(1, "b", 20.0, 0.1) == want
+    assert sweep.point_seed(1, "b", 20.0, 0.1, (("miss.fraction", "0.1"),)) != want
