@@ -9,6 +9,7 @@ soft start, ``exchange_every``: :func:`experiments.fused.run_nodes_fused`) and i
 
 More dimensions (``--vary KEY=V1,V2``, :func:`parse_vary`): any scenario key (``master.hand.stiffness``,
 ``slave.wall.stiffness``, ``node.exchange_every``), ``link.FIELD`` on both directions (``link.jitter_ms``), and
+the operator's approach speed (``operator.approach_speed_rad_s``: :func:`with_approach_speed`), and
 missed ticks injected into both sides' loops (``miss.fraction``, ``miss.run_ms``: each side its own
 :func:`experiments.lockstep.miss_pattern`, seeded from the point's seed; a missed tick is handled as the
 processes handle an overrun, the plant integrated on the held input). Every combination is a point; each key
@@ -133,6 +134,38 @@ MISS_KEYS = {
 }
 #: ``link.FIELD`` sets FIELD on both link directions (as the grid's delay and loss do)
 LINK_PREFIX = "link."
+#: the operator's approach speed: the first rising segment of the hand's keyframed intent takes
+#: (rise) / speed, the keyframes and the hold window after it move by the difference (:func:`with_approach_speed`)
+APPROACH_KEY = "operator.approach_speed_rad_s"
+
+
+def with_approach_speed(sc: BilateralScenario, speed: float) -> BilateralScenario:
+    """``sc`` with the hand intent's approach (its first rising keyframe segment) at ``speed`` (rad/s; m/s for
+    a PEA slave's scaled master, whose intent is in rad all the same) and everything after it, the hold window
+    included, moved by the change in the approach's duration. :class:`ConfigError` for a speed outside
+    (0, 20], an intent that is not keyframes or has no rising segment, or an approach that would end the
+    intent after the run."""
+    if isinstance(speed, bool) or not isinstance(speed, (int, float)) or not math.isfinite(speed) \
+            or not 0.0 < speed <= 20.0:
+        raise ConfigError(f"{APPROACH_KEY}: {speed!r} is not a speed in (0, 20] rad/s")
+    hand = sc.master.hand
+    it = hand.intent
+    if it.kind != "keyframes" or len(it.times_s) < 2:
+        raise ConfigError(f"{APPROACH_KEY}: needs a keyframed hand intent (master.hand.intent.kind = "
+                          f"\"keyframes\"), the scenario has {it.kind!r}")
+    times, vals = list(it.times_s), list(it.values)
+    i = next((j for j in range(len(vals) - 1) if vals[j + 1] > vals[j]), None)
+    if i is None:
+        raise ConfigError(f"{APPROACH_KEY}: the hand's intent has no approach (no rising keyframe segment)")
+    shift = (vals[i + 1] - vals[i]) / float(speed) - (times[i + 1] - times[i])
+    new_times = times[:i + 1] + [t + shift for t in times[i + 1:]]
+    if new_times[-1] > sc.duration_s + 1e-12:
+        raise ConfigError(f"{APPROACH_KEY}: at {speed:g} rad/s the intent ends at {new_times[-1]:g} s, after the "
+                          f"run's duration_s {sc.duration_s:g} s; lengthen duration_s")
+    hw = tuple(float(t) + shift for t in sc.hold_window_s) if sc.hold_window_s[0] >= times[i + 1] \
+        else sc.hold_window_s
+    new_hand = dataclasses.replace(hand, intent=dataclasses.replace(it, times_s=tuple(new_times)))
+    return dataclasses.replace(sc, master=dataclasses.replace(sc.master, hand=new_hand), hold_window_s=hw)
 
 
 def value_of(raw: str) -> Any:
@@ -206,9 +239,15 @@ def apply_case(base: BilateralScenario, case: tuple) -> BilateralScenario:
     from common.config import apply_overrides
 
     items = []
+    speed = None
     for key, raw in case:
         if key in MISS_KEYS:
             continue
+        if key == APPROACH_KEY:
+            speed = value_of(raw)
+            continue
+        if key.startswith("operator."):
+            raise ConfigError(f"--vary {key}: not an operator key; the one there is: {APPROACH_KEY}")
         if key.startswith("miss."):
             raise ConfigError(f"--vary {key}: not a missed-tick key; choose from {', '.join(MISS_KEYS)}")
         if key.startswith(LINK_PREFIX):
@@ -216,7 +255,8 @@ def apply_case(base: BilateralScenario, case: tuple) -> BilateralScenario:
             items += [f"to_slave.{leaf}={raw}", f"to_master.{leaf}={raw}"]
         else:
             items.append(f"{key}={raw}")
-    return apply_overrides(base, items) if items else base
+    sc = apply_overrides(base, items) if items else base
+    return with_approach_speed(sc, speed) if speed is not None else sc
 
 
 def _distinct(values: Iterable[Any]) -> list[Any]:

@@ -422,7 +422,9 @@ def _add_sweep(sub: argparse._SubParsersAction) -> None:
                    help="another grid dimension, repeatable: every value of LIST (comma-separated TOML values) "
                         "for KEY, combined with every other point. KEY is a scenario key (master.hand.stiffness, "
                         "slave.wall.stiffness, node.exchange_every, ...: 'teleop sweep --keys'), link.FIELD "
-                        "for FIELD on both link directions (link.jitter_ms), or missed ticks injected into both "
+                        "for FIELD on both link directions (link.jitter_ms), operator.approach_speed_rad_s (the hand's "
+                        "approach toward the wall at that speed, later keyframes and the hold window moved), or "
+                        "missed ticks injected into both "
                         "sides' loops and handled as the processes handle overruns: miss.fraction (0..0.5) and "
                         "miss.run_ms (longest run of consecutive misses, 0.1..50 ms; default 0.1: single ticks). "
                         "Each KEY is a column of results.json. Default: none")

@@ -175,6 +175,9 @@ def test_spawned_workers_give_the_same_results(monkeypatch):
     (["--vary", "miss.often=0.1"], "miss.often"),
     (["--vary", "link.delay_ms=5"], "--delay-ms"),
     (["--vary", "arch=a"], "--arch"),
+    (["--vary", "operator.approach_speed_rad_s=0"], "(0, 20]"),
+    (["--vary", "operator.approach_speed_rad_s=0.01"], "lengthen duration_s"),
+    (["--vary", "operator.pace=1"], "operator.approach_speed_rad_s"),
     (["--vary", "node.exchange_every=1", "--vary", "node.exchange_every=2"], "given twice"),
 ])
 def test_bad_arguments_exit_2_naming_them(argv, needle, tmp_path, capsys):
@@ -359,3 +362,19 @@ def test_without_vary_the_seeds_and_columns_stay_as_before():
     want = int.from_bytes(hashlib.blake2b(text.encode(), digest_size=8).digest(), "big") % 2 ** 31
     assert sweep.point_seed(1, "b", 20.0, 0.1) == want
     assert sweep.point_seed(1, "b", 20.0, 0.1, (("miss.fraction", "0.1"),)) != want
+
+
+@pytest.mark.parametrize("speed", [0.25, 2.0])
+def test_approach_speed_moves_the_first_contact_as_kinematics_say(speed):
+    """The default push: the intent rises from 0 to 1.25 rad starting at 1 s; the wall is at 1 rad. At
+    ``speed`` rad/s the intent reaches the wall at 1 + 1/speed s; the master follows through the hand's spring
+    and the slave through the link, so the slave touches the wall a little after that and before the intent
+    would at half the speed (closed form, not the code under test). The slave may lead the intent by up to
+    two encoder counts (2000 counts a turn: the position loop closes on the encoder), hence the lower bound."""
+    base = dataclasses.replace(BilateralScenario(), duration_s=14.0)     # room for the slow approach's intent
+    sc = sweep.point_scenario(base, "b", 0.0, 0.0, case=(("operator.approach_speed_rad_s", repr(speed)),))
+    rec = lockstep.run(dataclasses.replace(sc, duration_s=1.0 + 2.0 / speed + 0.5))
+    touch = rec["t"][int((rec["f_s"] > 0).argmax())]
+    assert (rec["f_s"] > 0).any()
+    count = 2 * math.pi / 2000
+    assert 1.0 + (1.0 - 2 * count) / speed <= touch <= 1.0 + 1.0 / speed + 0.5 * (1.0 / speed) + 0.1, touch
