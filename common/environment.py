@@ -176,3 +176,6 @@ class HandParams(Params):
     damping: float = param(0.01, unit="N·m·s/rad or N·s/m", help="hand damping b_h", min=0.0)
     intent: Trajectory = param(factory=lambda: constant(0.0), unit="rad or m",
                                help="where the operator means to move the master")
+    release_s: float | None = param(None, unit="s", min=0.0,
+                                    help="time at which the operator lets go of the master: from then on the hand "
+                                         "exerts no force (the classic haptic stability test); none: never")

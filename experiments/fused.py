@@ -73,7 +73,7 @@ _EMPTY = np.zeros(0, np.uint8)
 
 @kernel
 def _fused(k0, j0, phase0, k_end, up, now0, dt, latch,
-           ni_m, nf_m, qi_m, qf_m, P_m, S_m, miss_m, exch_m, plant_m, hk, hb, hand,
+           ni_m, nf_m, qi_m, qf_m, P_m, S_m, miss_m, exch_m, plant_m, hk, hb, release_s, hand,
            ni_s, nf_s, qi_s, qf_s, P_s, S_s, miss_s, exch_s, plant_s, alpha_s, wall, cp_s, mode_off, rng_sg, rng_lc,
            ibuf, ilen, icount, obuf, olen, r_i, r_f, rec):
     """Ticks ``[k0, k_end)`` of both nodes, from node ``j0``'s ``phase0`` at ``k0``; returns (code, tick, node):
@@ -112,7 +112,10 @@ def _fused(k0, j0, phase0, k_end, up, now0, dt, latch,
                     else:
                         rec[R_XM, k] = ps[S_X]
                         xh, vh = trajectory_eval(traj, t)
-                        rec[R_FM, k] = -(hk * (xh - ps[S_X]) + hb * (vh - ps[S_V]))
+                        if release_s >= 0.0 and t >= release_s:
+                            rec[R_FM, k] = 0.0          # the operator let go (MasterSide.hand_force_on_device)
+                        else:
+                            rec[R_FM, k] = -(hk * (xh - ps[S_X]) + hb * (vh - ps[S_V]))
                     if miss:
                         ev = K.node_timing(ni, nf, k, True)
                         if ev != 0:
@@ -283,6 +286,7 @@ def run_nodes_fused(sc, miss_master: np.ndarray | None = None, miss_slave: np.nd
 
     sargs = side_args()
     hk, hb = float(sc.master.hand.stiffness), float(sc.master.hand.damping)
+    release_s = -1.0 if sc.master.hand.release_s is None else float(sc.master.hand.release_s)
     events = sorted({k for w in down.values() for ab in w for k in ab if 0 <= k < n})
     k, j, phase = 0, 0, PH_START
     setup_s = time.perf_counter() - t_setup
@@ -313,7 +317,7 @@ def run_nodes_fused(sc, miss_master: np.ndarray | None = None, miss_slave: np.nd
         m, s = sides
         t_call = time.perf_counter()
         code, k, j = _fused(k, j, phase, k_end, up, now0, dt, latch,
-                            nm.ni, nm.nf, nm.qi, nm.qf, m.P, m.S, miss_m, int(nm.p.exchange_every), plant_m, hk, hb,
+                            nm.ni, nm.nf, nm.qi, nm.qf, m.P, m.S, miss_m, int(nm.p.exchange_every), plant_m, hk, hb, release_s,
                             hand,
                             ns.ni, ns.nf, ns.qi, ns.qf, s.P, s.S, miss_s, int(ns.p.exchange_every), plant_s, alpha_s,
                             wall, cp, mode_off, rng_sg, rng_lc,

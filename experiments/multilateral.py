@@ -162,6 +162,9 @@ class MultilateralScenario(Params):
                                                   "and 'stable'")
 
     def check(self) -> None:
+        if self.hand.release_s is not None:
+            raise ConfigError("MultilateralScenario.hand.release_s: the multilateral runner does not model the "
+                              "operator letting go; leave it unset (the bilateral runs do)")
         if len(self.slaves) < self.n_slaves:
             raise ConfigError(f"MultilateralScenario.slaves: {len(self.slaves)} given, n_slaves needs "
                               f"{self.n_slaves}")

@@ -23,6 +23,10 @@
    also the position loop's own time constant (1/C_x = 10 ms for C_x = 100 /s): a command pinned at the rail
    for longer than that is no longer the sliding-mode law acting but the amplifier. Saturating for a tick or
    a few at an encoder edge or a first contact is a transient and allowed; 1 % of a 10 s run is 100 ms.
+5. **Settled after the operator lets go** (:attr:`Verdict.release`, only with ``master.hand.release_s``):
+   from :data:`RELEASE_SETTLE_S` (1 s) after the hand lets go to the end of the run, both devices stay within
+   their position swing threshold (below: 10 encoder counts peak-to-peak for the RE-40). A device that drifts
+   off, rings or runs away after it is not settled: the classic haptic stability test.
 
 Oscillation
     Each signal is reduced to its **turning points with hysteresis** (:func:`turning_points`): a new maximum
@@ -119,6 +123,9 @@ GROWING_PER_CYCLE = 1.05
 DECAYING_PER_CYCLE = 0.9
 #: saturation: at the rail this long at a stretch, or this share of the run, is "long"
 SAT_LONG_S = 0.010
+#: the operator letting go (``master.hand.release_s``): both devices must be at rest this long after it
+#: (issue 11: "letting go of the master never makes either device run away; both settle within 1 s")
+RELEASE_SETTLE_S = 1.0
 SAT_TOTAL_FRACTION = 0.01
 #: position swing threshold in encoder counts (RE-40); force swing threshold as a share of the force limit
 COUNTS_FOR_SWING = 10
@@ -180,6 +187,13 @@ class Verdict:
     felt: dict[str, float]
     thresholds: dict[str, float]
     units: dict[str, str]
+    #: the operator letting go: ``release_s`` (None: never), ``settled`` (both devices within their position
+    #: swing threshold from ``RELEASE_SETTLE_S`` after it to the end), ``settle_s`` (from the release to the
+    #: first instant after which both stay within it; the rest of the run if never), ``motion_x_m`` /
+    #: ``motion_x_s`` (their peak-to-peak from release + 1 s to the end), ``judged`` (the run lasts that long)
+    release: dict = dataclasses.field(default_factory=lambda: {"release_s": None, "settled": True, "judged": False,
+                                                               "settle_s": 0.0, "motion_x_m": 0.0,
+                                                               "motion_x_s": 0.0})
 
     @property
     def worst(self) -> Episode | None:
@@ -201,6 +215,12 @@ class Verdict:
         for side, (frac, longest) in self.saturation.items():
             if longest >= SAT_LONG_S or frac >= SAT_TOTAL_FRACTION:
                 out.append(f"{side} actuator saturated {100 * frac:.2f} % of the run, longest {1e3 * longest:.1f} ms")
+        r = self.release
+        if not r["settled"]:
+            out.append(f"after the operator let go at {r['release_s']:g} s the devices did not settle within "
+                       f"{RELEASE_SETTLE_S:g} s: from then on x_m moved {r['motion_x_m']:.4g} "
+                       f"{self.units.get('x_m', '')} and x_s {r['motion_x_s']:.4g} {self.units.get('x_s', '')} "
+                       f"(peak to peak)")
         return out
 
     def metrics(self) -> tuple[dict, dict]:
@@ -220,6 +240,10 @@ class Verdict:
             "oscillation_end_s": w.end_s if w else 0.0,
             "oscillation_contact_fraction": w.contact_fraction if w else 0.0,
             "oscillation_growth_per_cycle": w.growth_per_cycle if w else 0.0,
+            "release_settled": bool(self.release["settled"]),
+            "release_settle_s": float(self.release["settle_s"]),
+            "release_motion_x_m": float(self.release["motion_x_m"]),
+            "release_motion_x_s": float(self.release["motion_x_s"]),
             "saturation_fraction_master": self.saturation["master"][0],
             "saturation_longest_master_s": self.saturation["master"][1],
             "saturation_fraction_slave": self.saturation["slave"][0],
@@ -543,10 +567,28 @@ def judge(sc, rec: dict[str, np.ndarray]) -> Verdict:
         if want > 0:
             felt["felt_force_ratio_hold"] = float(np.mean(-side * fm[idx])) / want
 
+    # -- the operator letting go: both devices at rest (within their swing thresholds) 1 s after it
+    release = {"release_s": sc.master.hand.release_s, "settled": True, "judged": False, "settle_s": 0.0,
+               "motion_x_m": 0.0, "motion_x_s": 0.0}
+    r0 = sc.master.hand.release_s
+    if r0 is not None and r0 < float(t[-1]):
+        def suffix_ptp(y):
+            y = np.where(np.isfinite(y), y, np.inf)         # a non-finite sample never counts as at rest
+            return np.maximum.accumulate(y[::-1])[::-1] - np.minimum.accumulate(y[::-1])[::-1]
+        pm, ps_ = suffix_ptp(xm), suffix_ptp(xs)
+        rest = (pm < th["x_m"]) & (ps_ < th["x_s"]) & (t >= r0)
+        i_rest = int(np.argmax(rest)) if rest.any() else n
+        release["settle_s"] = (float(t[i_rest]) if i_rest < n else float(t[-1]) + dt) - r0
+        after = t >= r0 + RELEASE_SETTLE_S
+        if after.any():
+            release["judged"] = True
+            release["motion_x_m"] = _finite(float(pm[int(np.argmax(after))]))
+            release["motion_x_s"] = _finite(float(ps_[int(np.argmax(after))]))
+            release["settled"] = bool(release["settle_s"] <= RELEASE_SETTLE_S + 0.5 * dt)
     xu, fu = ("m", "N") if pea else ("rad", "N·m")
     units = {"x_m": "rad", "x_s": xu, "f_m": "N·m", "f_s": fu}
-    stable = bool(bounded and hold_ok and not osc and not sat_long)
+    stable = bool(bounded and hold_ok and not osc and not sat_long and release["settled"])
     return Verdict(stable=stable, bounded=bounded, hold_ok=hold_ok, contact_reentries_in_hold=reentries,
                    hold_ptp_ok=ptp_ok, saturated_long=sat_long, oscillations=osc, settling=settling,
                    saturation=sat, energy=energy, windows=windows, drag=drag, felt=felt, thresholds=th,
-                   units=units)
+                   units=units, release=release)

@@ -36,10 +36,11 @@ from common.sides import MasterParams  # noqa: F401  (re-exported: the side buil
 ARCH_CODES = {"a": 0, "b": 1, "c": 2}
 
 #: P header: architecture code, dt, encoder resolution and phase, then the offsets of the component blocks
-#: (plant, observer, law, drive, hand intent trajectory)
+#: (plant, observer, law, drive, hand intent trajectory), and the hand's release: the plant without the hand's
+#: coupling (the device after the operator lets go) and the release time (s; negative: never)
 (MP_ARCH, MP_DT, MP_ENC_RES, MP_ENC_PHASE, MP_O_PLANT, MP_O_OBS, MP_O_LAW, MP_O_DRIVE, MP_O_HAND, MP_O_HAND_N,
- MP_OS_PLANT, MP_OS_OBS, MP_OS_LAW, MP_OS_LAW_N, MP_OS_DRIVE) = range(15)
-MP_HDR = 16
+ MP_OS_PLANT, MP_OS_OBS, MP_OS_LAW, MP_OS_LAW_N, MP_OS_DRIVE, MP_O_PLANT_FREE, MP_RELEASE_S) = range(17)
+MP_HDR = 18
 #: S header: the current applied last tick, the last f_hat and x_meas, the sequence number, and the restart
 #: request of :meth:`MasterSide.restart_law` (flag, input); then the component states
 MS_U, MS_F_HAT, MS_X_MEAS, MS_SEQ, MS_RESTART, MS_RESTART_U = range(6)
@@ -54,12 +55,21 @@ def master_restart_law_k(P, S):
 
 
 @kernel
+def master_plant_offset(P, t):
+    """Where the plant's parameters start at time ``t``: the device held by the hand, or after the operator let
+    go (``release_s``) the same device free of the hand's spring and damper."""
+    r = P[MP_RELEASE_S]
+    return int(P[MP_O_PLANT_FREE]) if r >= 0.0 and t >= r else int(P[MP_O_PLANT])
+
+
+@kernel
 def master_step_kernel(P, S, tick, peer_position, peer_force, peer_age_ticks, has_peer):
     """One master tick (read -> update -> write, no I/O); returns ``(x_meas, f_hat, mode)`` (mode 0).
 
     ``peer_*``: the newest slave sample (``has_peer`` False before the first); ``peer_age_ticks``: this tick
     minus its send tick."""
-    op, ps = int(P[MP_O_PLANT]), int(P[MP_OS_PLANT])
+    t = tick * P[MP_DT]
+    op, ps = master_plant_offset(P, t), int(P[MP_OS_PLANT])
     plant_p, plant_s = P[op:op + P_SIZE], S[ps:ps + S_SIZE]
     o, so = int(P[MP_O_OBS]), int(P[MP_OS_OBS])
     obs_p, obs_s = P[o:o + FO_P_SIZE], S[so:so + FO_S_SIZE]
@@ -69,7 +79,6 @@ def master_step_kernel(P, S, tick, peer_position, peer_force, peer_age_ticks, ha
     law_p, law_s = P[o:], S[nl:nl + int(P[MP_OS_LAW_N])]
     o = int(P[MP_O_HAND])
     hand = P[o:o + int(P[MP_O_HAND_N])]
-    t = tick * P[MP_DT]
     # read: the encoder, and the observer (3.34)-(3.35) with the current applied over the last tick
     x_meas = encoder_count_read(P[MP_ENC_RES], P[MP_ENC_PHASE], plant_s[S_X])
     f_hat = force_observer_step(obs_p, obs_s, x_meas, S[MS_U])
@@ -105,7 +114,7 @@ def master_step_kernel(P, S, tick, peer_position, peer_force, peer_age_ticks, ha
 @kernel
 def master_hold_kernel(P, S, tick, brake):
     """A missed tick (:meth:`MasterSide.hold_step`): sensors keep sampling, the drive holds, brakes or coasts."""
-    op, ps = int(P[MP_O_PLANT]), int(P[MP_OS_PLANT])
+    op, ps = master_plant_offset(P, tick * P[MP_DT]), int(P[MP_OS_PLANT])
     plant_p, plant_s = P[op:op + P_SIZE], S[ps:ps + S_SIZE]
     o, so = int(P[MP_O_OBS]), int(P[MP_OS_OBS])
     o2 = int(P[MP_O_DRIVE])
@@ -136,6 +145,7 @@ class MasterSide:
         self.dt = dt_s
         mp = p.plant
         self.plant = dc_motor(mp, dt_s, p.hand.stiffness, p.hand.damping)
+        self.plant_free = dc_motor(mp, dt_s)        # after the operator lets go (p.hand.release_s)
         self.encoder = Encoder(p.encoder)
         self.observer = ForceObserver(p.observer, mp.inertia_kgm2, mp.viscous_nms_per_rad,
                                       mp.torque_constant_nm_per_a, dt_s)
@@ -165,6 +175,8 @@ class MasterSide:
             MP_ARCH: ARCH_CODES[arch], MP_DT: dt_s, MP_ENC_RES: self.encoder.res, MP_ENC_PHASE: self.encoder.phase,
             MP_O_PLANT: arr.param(self.plant.P), MP_O_OBS: arr.param(self.observer.P),
             MP_O_DRIVE: arr.param(self.drive.P), MP_O_HAND: arr.param(hand), MP_O_HAND_N: hand.size,
+            MP_O_PLANT_FREE: arr.param(self.plant_free.P),
+            MP_RELEASE_S: -1.0 if p.hand.release_s is None else float(p.hand.release_s),
             MP_O_LAW: arr.param(self.law.P),      # last: the law's block runs to the end of P
             MP_OS_PLANT: arr.s_offset("plant"), MP_OS_OBS: arr.s_offset("obs"), MP_OS_LAW: arr.s_offset("law"),
             MP_OS_LAW_N: law_size, MP_OS_DRIVE: arr.s_offset("drive")})
@@ -178,8 +190,10 @@ class MasterSide:
     seq = _view(MS_SEQ, int)
 
     def hand_force_on_device(self, t: float) -> float:
-        """True force of the hand on the device (N·m): what the operator pushes with."""
+        """True force of the hand on the device (N·m): what the operator pushes with (0 once it let go)."""
         h = self.p.hand
+        if h.release_s is not None and t >= h.release_s:
+            return 0.0
         xh, vh = evaluate(h.intent, t)
         return h.stiffness * (xh - self.state.x) + h.damping * (vh - self.state.v)
 

@@ -5,6 +5,7 @@ Oracles from outside the code under test: the quasi-static force balance of the 
 issue. The two 10 s three-peer runs (0 ms and 5 ms) are shared by module-scoped fixtures.
 """
 
+import dataclasses
 import math
 
 import numpy as np
@@ -173,3 +174,11 @@ def test_registered():
     assert exp.title == "Multilateral: one master, two slaves touching different walls"
     assert isinstance(exp.default_scenario, MultilateralScenario)
     assert exp.default_scenario.task == TaskParams(c_delayed_per_s=40.0, d_x_delayed_per_s=60.0)
+
+
+def test_release_is_refused_not_ignored():
+    """The multilateral runner has its own hand model, without the release: setting it is an error naming the
+    key, never a silently ignored setting."""
+    sc = MultilateralScenario()
+    with pytest.raises(ConfigError, match="hand.release_s"):
+        dataclasses.replace(sc, hand=dataclasses.replace(sc.hand, release_s=3.0))

@@ -260,3 +260,65 @@ def test_runs_known_to_settle_are_stable(arch, delay_ms):
     assert m["stable"] is True and m["oscillation_count"] == 0
     assert m["drag_approach"] <= 5e-3                   # the issue's goal at 500 ms holds at every one here
     assert m["approach_end_s"] > m["approach_start_s"] == pytest.approx(1.0)
+
+
+# ---- the operator letting go (master.hand.release_s): both devices must settle within 1 s
+
+
+def _released(sc, at_s):
+    h = dataclasses.replace(sc.master.hand, release_s=at_s)
+    return dataclasses.replace(sc, master=dataclasses.replace(sc.master, hand=h))
+
+
+@pytest.mark.parametrize("drift_rad_s, settled", [(0.0, True), (0.1, False)])
+def test_synthetic_release_settled_only_if_both_devices_come_to_rest(drift_rad_s, settled):
+    """A transparent run whose devices, after the hand lets go at 8.5 s (free space), either stop where they
+    are or keep creeping at ``drift`` rad/s: 0.1 rad/s moves them 50 mrad from 1 s after the release to the
+    end (0.5 s), more than 10 counts (31 mrad); no turning points, so no oscillation rule can see it, only the
+    release rule."""
+    sc = _released(BilateralScenario(), 8.5)
+    run_ = _synthetic_run(sc)
+    t = run_["t"]
+    after = t >= 8.5
+    x_stop = run_["x_m"][np.argmax(after)]
+    x = np.where(after, x_stop + drift_rad_s * (t - 8.5), run_["x_m"])
+    run_.update(x_m=x, x_s=x.copy())
+    v = vd.judge(sc, run_)
+    assert not v.oscillations and v.bounded
+    assert v.release["judged"] and v.release["settled"] is settled and v.stable is settled
+    if settled:
+        assert v.release["settle_s"] == pytest.approx(0.0, abs=DT)
+    else:
+        assert v.release["motion_x_m"] == pytest.approx(0.1 * 0.5, rel=0.01)
+        assert any("let go at 8.5 s" in r for r in v.reasons())
+
+
+def test_release_without_release_s_is_not_judged():
+    sc = BilateralScenario()
+    v = vd.judge(sc, _synthetic_run(sc))
+    assert v.release == {"release_s": None, "settled": True, "judged": False, "settle_s": 0.0, "motion_x_m": 0.0,
+                         "motion_x_s": 0.0}
+
+
+@pytest.mark.parametrize("arch, at_s", [("a", 2.5), ("b", 2.5), ("b", 5.0)])
+def test_letting_go_of_the_master_runs_away_in_force_rendering_architectures(arch, at_s):
+    """The constructed failing case (a finding for issue 11, not fixed yet): in (a) and (b) the master renders
+    the slave's force through the SMFC on its observer's estimate of the hand's force; once the hand lets go
+    that estimate no longer depends on the current (no environment), so the incremental law keeps whatever
+    current it had (-0.64 A after the slave's first contact in (b) at 2.5 s) and the free master accelerates
+    without end, the slave following it: thousands of rad by the end of the run. The run stays finite for
+    a while, and the old verdict called (a) at 2.5 s stable; the release rule does not."""
+    sc = _released(scenario(arch), at_s)
+    rec = run(sc)
+    v = vd.judge(sc, rec)
+    assert not v.release["settled"] and not v.stable
+    assert max(v.release["motion_x_m"], v.release["motion_x_s"]) > 0.5           # rad: far beyond 31 mrad
+
+
+def test_letting_go_in_free_space_settles_in_the_task_based_architecture():
+    """(c) has no force loop on the hand: let go during the approach, both devices stop within 1 s (measured:
+    at once, within 10 counts) and the run is stable."""
+    sc = _released(scenario("c"), 2.5)
+    v = vd.judge(sc, run(sc))
+    assert v.release["judged"] and v.release["settled"] and v.stable, v.reasons()
+    assert v.release["settle_s"] <= vd.RELEASE_SETTLE_S
