@@ -67,9 +67,11 @@ class SlavePositionLaw:
 
 
 @kernel
-def master_force_step(p, s, f_m, f_s_peer, has_u_prev, u_prev, n):
-    """(a), (b) master: the SMFC (3.32) on ``sigma = -beta F_s(delayed) - F_m``; ``p`` = [beta, SMFC P]."""
-    return smfc_step(p[1:], s, -p[0] * f_s_peer, f_m, has_u_prev, u_prev, n)
+def master_force_step(p, s, f_m, f_s_peer, has_u_prev, u_prev, n, f_damp=0.0):
+    """(a), (b) master: the SMFC (3.32) on ``sigma = -beta F_s(delayed) - f_damp - F_m``; ``p`` = [beta, SMFC P].
+
+    ``f_damp``: a virtual damper's force on the hand (``b_v v_m``, master/side.py), zero in the thesis's law."""
+    return smfc_step(p[1:], s, -p[0] * f_s_peer - f_damp, f_m, has_u_prev, u_prev, n)
 
 
 class MasterForceLaw:

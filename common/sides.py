@@ -26,6 +26,12 @@ from common.sensors import EncoderParams, NoisySensorParams
 from common.smc import SMFCParams, SMHCParams, SMMRCParams, SMPCParams, SMPEEParams, SlopeParams
 
 
+#: the master's virtual damping (N·m·s/rad): J / 0.1 s for the RE-40 (1.35e-5 kg m²), so a free master stops
+#: with a ~0.1 s time constant instead of coasting for J/c = 5.2 s; on the operator's hand it is 0.06 mN·m at
+#: the default approach (0.42 rad/s)
+DEFAULT_VIRTUAL_DAMPING = 1.35e-4
+
+
 @dataclasses.dataclass(frozen=True)
 class MasterParams(Params):
     """Everything on the master's side."""
@@ -39,6 +45,12 @@ class MasterParams(Params):
     force_law: SMFCParams = param(factory=lambda: SMFCParams(d_per_s=300.0, damping_estimate=0.5, lam=1.0,
                                                              sigma_dot_cutoff_rad_s=300.0),
                                   help="SMFC tracking -beta F_s (architectures a, b)")
+    virtual_damping_nms_per_rad: float = param(
+        DEFAULT_VIRTUAL_DAMPING, unit="N·m·s/rad", min=0.0, max=1.0,
+        help="architectures a, b: a virtual damper in the rendered force (F_ref = -beta F_s - b_v v_m, v_m the "
+             "encoder's velocity low-passed at 50 Hz). Beyond the thesis: with no hand on the device the SMFC's "
+             "force estimate no longer depends on the current, so without it a master the operator lets go of "
+             "keeps its last current and runs away; 0: the thesis's law")
 
 
 PLANT_KINDS = ("re40", "pea")

@@ -925,6 +925,11 @@ def _why_not_stable(r: dict, units: dict) -> str:
                      f"{r.get('oscillation_amplitude_ratio', 0):.3g}x its threshold) at {r.get('oscillation_frequency_hz', 0):.3g} Hz, "
                      f"{r.get('oscillation_start_s', 0):.2f}-{r.get('oscillation_end_s', 0):.2f} s, "
                      f"{'contact' if cf >= 0.5 else 'free space'} ({100 * cf:.0f} % in contact), x{g:.3g} a cycle")
+    if r.get("release_settled") is False:
+        parts.append("not at rest 1 s after the operator let go (then x_m moved {:.3g} rad, x_s {:.3g} peak to peak; "
+                     "settled after {:.2f} s)".format(r.get("release_motion_x_m") or 0.0,
+                                                     r.get("release_motion_x_s") or 0.0,
+                                                     r.get("release_settle_s") or 0.0))
     if r.get("saturated_long"):
         parts.append("actuator saturated: master {:.1f} % (longest {:.1f} ms), slave {:.1f} % (longest {:.1f} ms)"
                      .format(100 * (r.get("saturation_fraction_master") or 0),
@@ -940,7 +945,8 @@ def _verdict_lines(recs: list[dict], units: dict) -> list[str]:
     L = ["## Why not stable", ""]
     L.append("`stable` is the whole-run verdict (`experiments/verdict.py`): finite and bounded, no contact limit "
              "cycle in the hold (the thesis's test), no growing or sustained oscillation of x_m, x_s, f_m or f_s "
-             "anywhere in the run, no actuator saturated for long.")
+             "anywhere in the run, no actuator saturated for long, and (with master.hand.release_s) both devices "
+             "at rest 1 s after the operator lets go.")
     L.append("")
     if not bad:
         L.append("Every run is stable.")

@@ -39,11 +39,14 @@ ARCH_CODES = {"a": 0, "b": 1, "c": 2}
 #: (plant, observer, law, drive, hand intent trajectory), and the hand's release: the plant without the hand's
 #: coupling (the device after the operator lets go) and the release time (s; negative: never)
 (MP_ARCH, MP_DT, MP_ENC_RES, MP_ENC_PHASE, MP_O_PLANT, MP_O_OBS, MP_O_LAW, MP_O_DRIVE, MP_O_HAND, MP_O_HAND_N,
- MP_OS_PLANT, MP_OS_OBS, MP_OS_LAW, MP_OS_LAW_N, MP_OS_DRIVE, MP_O_PLANT_FREE, MP_RELEASE_S) = range(17)
-MP_HDR = 18
+ MP_OS_PLANT, MP_OS_OBS, MP_OS_LAW, MP_OS_LAW_N, MP_OS_DRIVE, MP_O_PLANT_FREE, MP_RELEASE_S, MP_B_V,
+ MP_V_A) = range(19)
+MP_HDR = 20
+#: the velocity estimate behind the virtual damping: the encoder's difference low-passed at this cutoff
+VELOCITY_CUTOFF_HZ = 50.0
 #: S header: the current applied last tick, the last f_hat and x_meas, the sequence number, and the restart
 #: request of :meth:`MasterSide.restart_law` (flag, input); then the component states
-MS_U, MS_F_HAT, MS_X_MEAS, MS_SEQ, MS_RESTART, MS_RESTART_U = range(6)
+MS_U, MS_F_HAT, MS_X_MEAS, MS_SEQ, MS_RESTART, MS_RESTART_U, MS_V, MS_X_PREV = range(8)
 MS_HDR = 8
 
 
@@ -60,6 +63,18 @@ def master_plant_offset(P, t):
     go (``release_s``) the same device free of the hand's spring and damper."""
     r = P[MP_RELEASE_S]
     return int(P[MP_O_PLANT_FREE]) if r >= 0.0 and t >= r else int(P[MP_O_PLANT])
+
+
+@kernel
+def master_velocity(P, S, x_meas):
+    """The device's velocity from its encoder, low-passed (:data:`VELOCITY_CUTOFF_HZ`), updated every tick
+    (stepped or missed); the first tick starts it at rest."""
+    if S[MS_SEQ] == 0.0 and S[MS_V] == 0.0 and S[MS_X_PREV] == 0.0:
+        S[MS_X_PREV] = x_meas
+    a = P[MP_V_A]
+    S[MS_V] = a * S[MS_V] + (1.0 - a) * (x_meas - S[MS_X_PREV]) / P[MP_DT]
+    S[MS_X_PREV] = x_meas
+    return S[MS_V]
 
 
 @kernel
@@ -82,6 +97,7 @@ def master_step_kernel(P, S, tick, peer_position, peer_force, peer_age_ticks, ha
     # read: the encoder, and the observer (3.34)-(3.35) with the current applied over the last tick
     x_meas = encoder_count_read(P[MP_ENC_RES], P[MP_ENC_PHASE], plant_s[S_X])
     f_hat = force_observer_step(obs_p, obs_s, x_meas, S[MS_U])
+    v_meas = master_velocity(P, S, x_meas)
     # update: ticks since the law's last step, and the input it resumes from (its own unless restarted: after
     # the overload safe state, or when the drive's watchdog acted on the ticks the loop missed)
     if drive_acted_k(P, int(P[MP_O_DRIVE]), drive_s) and S[MS_RESTART] == 0.0:
@@ -101,7 +117,8 @@ def master_step_kernel(P, S, tick, peer_position, peer_force, peer_age_ticks, ha
         u = task_step(law_p, law_s, xin, fin, has_u_prev, u_prev, float(age), math.inf, 0.0, False, 0.0, n)
     else:
         fs = peer_force if has_peer else 0.0
-        u = master_force_step(law_p, law_s, f_hat, fs, has_u_prev, u_prev, n)      # SMFC (3.32)
+        u = master_force_step(law_p, law_s, f_hat, fs, has_u_prev, u_prev, n,      # SMFC (3.32)
+                              P[MP_B_V] * v_meas)
     # write: the current to the plant, which moves against the operator's hand
     xh, vh = trajectory_eval(hand, t)
     drive_s[DR_U_CMD] = u
@@ -124,6 +141,7 @@ def master_hold_kernel(P, S, tick, brake):
     hand = P[oh:oh + int(P[MP_O_HAND_N])]
     x_meas = encoder_count_read(P[MP_ENC_RES], P[MP_ENC_PHASE], plant_s[S_X])
     S[MS_X_MEAS] = x_meas
+    master_velocity(P, S, x_meas)
     S[MS_F_HAT] = force_observer_step(P[o:o + FO_P_SIZE], S[so:so + FO_S_SIZE], x_meas, S[MS_U])
     if brake:
         u = drive_brake(drive_p, drive_s, plant_s[S_V])
@@ -177,6 +195,8 @@ class MasterSide:
             MP_O_DRIVE: arr.param(self.drive.P), MP_O_HAND: arr.param(hand), MP_O_HAND_N: hand.size,
             MP_O_PLANT_FREE: arr.param(self.plant_free.P),
             MP_RELEASE_S: -1.0 if p.hand.release_s is None else float(p.hand.release_s),
+            MP_B_V: p.virtual_damping_nms_per_rad if arch in ("a", "b") else 0.0,
+            MP_V_A: math.exp(-2.0 * math.pi * VELOCITY_CUTOFF_HZ * dt_s),
             MP_O_LAW: arr.param(self.law.P),      # last: the law's block runs to the end of P
             MP_OS_PLANT: arr.s_offset("plant"), MP_OS_OBS: arr.s_offset("obs"), MP_OS_LAW: arr.s_offset("law"),
             MP_OS_LAW_N: law_size, MP_OS_DRIVE: arr.s_offset("drive")})
@@ -211,6 +231,7 @@ class MasterSide:
         xh, vh = evaluate(self.p.hand.intent, tick * self.dt)
         self.state.x, self.state.v = float(xh), float(vh)
         self.x_meas = self.encoder.read(self.state.x)
+        self.S[MS_X_PREV], self.S[MS_V] = self.x_meas, 0.0
         self.obs_state = ObserverState(self.x_meas, s=self.obs_state.s)
         self.f_hat = 0.0
 

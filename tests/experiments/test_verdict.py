@@ -300,19 +300,59 @@ def test_release_without_release_s_is_not_judged():
                          "motion_x_s": 0.0}
 
 
+def _thesis_law(sc):
+    """The master's SMFC as the thesis has it: no virtual damping (master.virtual_damping_nms_per_rad = 0)."""
+    return dataclasses.replace(sc, master=dataclasses.replace(sc.master, virtual_damping_nms_per_rad=0.0))
+
+
 @pytest.mark.parametrize("arch, at_s", [("a", 2.5), ("b", 2.5), ("b", 5.0)])
-def test_letting_go_of_the_master_runs_away_in_force_rendering_architectures(arch, at_s):
-    """The constructed failing case (a finding for issue 11, not fixed yet): in (a) and (b) the master renders
-    the slave's force through the SMFC on its observer's estimate of the hand's force; once the hand lets go
-    that estimate no longer depends on the current (no environment), so the incremental law keeps whatever
-    current it had (-0.64 A after the slave's first contact in (b) at 2.5 s) and the free master accelerates
-    without end, the slave following it: thousands of rad by the end of the run. The run stays finite for
-    a while, and the old verdict called (a) at 2.5 s stable; the release rule does not."""
-    sc = _released(scenario(arch), at_s)
-    rec = run(sc)
-    v = vd.judge(sc, rec)
+def test_letting_go_of_the_thesis_master_runs_away(arch, at_s):
+    """The constructed failing case: in (a) and (b) the master renders the slave's force through the SMFC on
+    its observer's estimate of the hand's force; once the hand lets go that estimate no longer depends on the
+    current (no environment), so the thesis's incremental law keeps whatever current it had (-0.64 A after the
+    slave's first contact in (b) at 2.5 s) and the free master accelerates without end, the slave following
+    it: thousands of rad by the end of the run. The old verdict called (a) at 2.5 s stable (still finite
+    then); the release rule does not."""
+    sc = _thesis_law(_released(scenario(arch), at_s))
+    v = vd.judge(sc, run(sc))
     assert not v.release["settled"] and not v.stable
     assert max(v.release["motion_x_m"], v.release["motion_x_s"]) > 0.5           # rad: far beyond 31 mrad
+
+
+_B_FREE = pytest.mark.xfail(strict=True, reason="issue 11: in (b) the damped free master and the slave's reflex "
+                                                "keep a 4.6 Hz ring of ~19 mrad after a release in free space")
+
+
+@pytest.mark.parametrize("arch, at_s", [("a", 2.5), ("a", 8.5), pytest.param("b", 2.5, marks=_B_FREE),
+                                        pytest.param("b", 8.5, marks=_B_FREE)])
+def test_the_virtual_damper_stops_a_master_let_go_in_free_space(arch, at_s):
+    """The default master adds a virtual damper to the rendered force (b_v = J / 0.1 s, 0.06 mN·m on the hand
+    at the default approach speed), which closes the free master's loop through its velocity: let go during
+    the approach (2.5 s) or after the retract (8.5 s), both devices are at rest within 1 s in (a). In (b) the
+    runaway is gone (tens of mrad instead of thousands of rad) but a ring stays (strict xfail)."""
+    sc = _released(scenario(arch), at_s)
+    v = vd.judge(sc, run(sc))
+    assert v.release["judged"] and v.release["settled"] and v.stable, v.reasons()
+
+
+@pytest.mark.parametrize("arch", ["a", "b"])
+def test_letting_go_in_contact_is_bounded_by_the_damper(arch):
+    """Let go in the hold (5 s), the rendered wall force pushes the free master back; the thesis's law then
+    runs away (tens of thousands of rad: above), the damped master travels back a few tens of rad at most and
+    stops. Not settled within 1 s (the strict xfail below keeps that visible), but bounded."""
+    sc = _released(scenario(arch), 5.0)
+    rec_thesis, rec = run(_thesis_law(sc)), run(sc)
+    assert np.max(np.abs(rec_thesis["x_m"])) > 1000.0
+    assert np.max(np.abs(rec["x_m"])) < 30.0 and np.max(np.abs(rec["x_s"])) < 30.0
+
+
+@pytest.mark.xfail(strict=True, reason="issue 11: a master let go in contact is pushed back by the rendered wall "
+                                       "force and does not settle within 1 s (10-24 rad of travel)")
+@pytest.mark.parametrize("arch", ["a", "b"])
+def test_letting_go_in_contact_settles_within_a_second(arch):
+    sc = _released(scenario(arch), 5.0)
+    v = vd.judge(sc, run(sc))
+    assert v.release["settled"], v.reasons()
 
 
 def test_letting_go_in_free_space_settles_in_the_task_based_architecture():
