@@ -27,10 +27,10 @@ test: $(STAMP)
 	$(BIN)/python -m teleop.warm
 	$(BIN)/python -m pytest -q --durations=15
 
-## make bench: performance figures (not part of the test suite)
+## make bench: performance figures (not part of the test suite); make bench ARGS="--only sweep" for one part
 bench: $(STAMP)
 	$(BIN)/python -m teleop.warm
-	$(BIN)/python -m bench
+	$(BIN)/python -m bench $(ARGS)
 
 clean:
 	rm -rf $(VENV) runs .pytest_cache .numba-cache
