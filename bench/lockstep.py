@@ -9,7 +9,8 @@ from __future__ import annotations
 
 import time
 
-from experiments.lockstep import BilateralScenario, run as run_bilateral
+from experiments.lockstep import run as run_bilateral
+from link.scenario import BilateralScenario
 
 METHOD = ("perf_counter around experiments.lockstep.run of the default 10 s sweep scenario, best of 2 runs, "
           "one process")

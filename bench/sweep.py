@@ -18,7 +18,7 @@ def names() -> list[str]:
 
 
 def run(selected=None, steps: int = 0, batch: int = 0, do_profile: bool = False) -> list[dict]:
-    from experiments.lockstep import BilateralScenario
+    from link.scenario import BilateralScenario
     from experiments.sweep import DEFAULT_ARCHS, DEFAULT_DELAYS_MS, DEFAULT_LOSSES, run_sweep
 
     with tempfile.TemporaryDirectory() as d:

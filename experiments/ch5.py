@@ -26,7 +26,8 @@ from common.environment import HandParams, WallParams, constant, keyframes
 from common.params import Params, param
 from experiments import figures
 from experiments.framework import Claim, Experiment, ExperimentResult, register
-from experiments.lockstep import BilateralScenario, metrics, run
+from experiments.lockstep import metrics, run
+from link.scenario import BilateralScenario
 from master.side import MasterParams
 from slave.side import SlaveParams
 

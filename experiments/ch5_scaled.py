@@ -63,7 +63,8 @@ from common.params import ConfigError, Params, param
 from common.smc import MODE_POSITION
 from experiments import figures
 from experiments.framework import Claim, Experiment, ExperimentResult, register
-from experiments.lockstep import BilateralScenario, metrics, run
+from experiments.lockstep import metrics, run
+from link.scenario import BilateralScenario
 from master.side import MasterParams
 from slave.side import pea_slave
 

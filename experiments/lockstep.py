@@ -46,7 +46,7 @@ import math
 
 import numpy as np
 
-from link.scenario import ARCHS, BilateralScenario, task_law  # noqa: F401  (re-exported)
+from link.scenario import BilateralScenario, task_law
 from experiments import verdict as _verdict
 from master.side import MasterSide
 from slave.side import SlaveSide

@@ -71,7 +71,7 @@ from typing import Any, Iterable, Sequence, TextIO
 from common.config import dump_toml, to_dict
 from common.params import ConfigError
 from experiments.framework import git_commit, to_jsonable, versions
-from experiments.lockstep import ARCHS, BilateralScenario
+from link.scenario import ARCHS, BilateralScenario
 
 __all__ = [
     "ARCH_NAMES",
@@ -515,7 +515,13 @@ def _pool(base: BilateralScenario, workers: int, n_tasks: int, info: dict) -> _c
         return None
     method = start_method()
     info["start_method"] = method
-    import experiments.lockstep  # noqa: F401 -- imported once here, inherited by forked workers
+    if method == "fork":
+        # load the compiled core here once (numba loads a cached kernel at its first call, not at import), so
+        # that forked workers inherit it instead of each loading it again before its first run
+        import dataclasses as _dc
+
+        from experiments.fused import run_nodes_fused
+        run_nodes_fused(_dc.replace(base, duration_s=2 * base.dt_s))
 
     return _cf.ProcessPoolExecutor(max_workers=min(workers, n_tasks),
                                    mp_context=multiprocessing.get_context(method),

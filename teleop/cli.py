@@ -316,7 +316,7 @@ def _finite(t: str) -> float:
 def _cmd_sweep(args: argparse.Namespace) -> int:
     from common.config import apply_overrides, load_toml, merge
     from experiments import sweep
-    from experiments.lockstep import ARCHS, BilateralScenario
+    from link.scenario import ARCHS, BilateralScenario
 
     if args.keys:
         from common.config import key_reference

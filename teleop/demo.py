@@ -179,7 +179,8 @@ def _report(out: Path, procs: dict, rc: dict, quiet: bool, interrupted: bool = F
             sums[role] = None
     metrics = None
     from common.config import load_toml, merge
-    from experiments.lockstep import BilateralScenario, metrics as bilateral_metrics
+    from experiments.lockstep import metrics as bilateral_metrics
+    from link.scenario import BilateralScenario
     try:
         sc = merge(BilateralScenario(), load_toml(out / "slave" / "scenario.toml"))
         ran = min(int(sums[r]["ticks_planned"]) for r in ("master", "slave")) if all(sums.values()) else None

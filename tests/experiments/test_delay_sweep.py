@@ -7,7 +7,7 @@ on two worker processes; the module-scoped fixture runs it once (about a minute 
 
 import pytest
 
-from experiments.lockstep import BilateralScenario
+from link.scenario import BilateralScenario
 from experiments.sweep import run_sweep
 
 DELAYS = (0, 1, 5, 10, 20, 50, 100, 200, 500)

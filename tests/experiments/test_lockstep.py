@@ -8,7 +8,8 @@ with that issue.
 import numpy as np
 import pytest
 
-from experiments.lockstep import BilateralScenario, metrics, run
+from experiments.lockstep import metrics, run
+from link.scenario import BilateralScenario
 from link.model import LinkParams
 
 

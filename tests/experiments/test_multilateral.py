@@ -15,8 +15,8 @@ from common.bilateral import TaskParams
 from common.environment import HandParams, WallParams, keyframes
 from common.params import ConfigError
 from experiments import framework
-from experiments.lockstep import BilateralScenario
 from experiments.lockstep import run as lockstep_run
+from link.scenario import BilateralScenario
 from experiments.multilateral import (LinkOverride, MultilateralScenario, SlaveSpec, link_seed, metrics, report,
                                       run)
 from link.model import LinkParams

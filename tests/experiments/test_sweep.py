@@ -17,7 +17,7 @@ import pytest
 
 from common.config import apply_overrides, merge
 from experiments import lockstep, sweep
-from experiments.lockstep import BilateralScenario
+from link.scenario import BilateralScenario
 from link.model import LinkParams
 from teleop import cli
 

@@ -17,7 +17,8 @@ import pytest
 
 from common.environment import evaluate_array
 from experiments import verdict as vd
-from experiments.lockstep import BilateralScenario, metrics, run
+from experiments.lockstep import metrics, run
+from link.scenario import BilateralScenario
 from link.model import LinkParams
 
 DT = 1e-4

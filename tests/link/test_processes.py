@@ -276,7 +276,8 @@ def test_demo_across_two_network_namespaces(two_hosts, tmp_path, record_property
 def _distributed_vs_lockstep(procs, base: Path) -> dict:
     """One two-process run of the comparison scenario and its metrics against both lockstep references."""
     from common.config import apply_overrides, load_toml, merge
-    from experiments.lockstep import BilateralScenario, metrics, run
+    from experiments.lockstep import metrics, run
+    from link.scenario import BilateralScenario
     from teleop.demo import merged_records
 
     s, m, _, _ = _start_pair(procs, base, _session(), duration_s=COMPARE_S, overrides=COMPARE_OVERRIDES)

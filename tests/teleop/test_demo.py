@@ -218,7 +218,7 @@ def test_a_runaway_or_a_force_beyond_its_limit_is_a_fault_line_and_exit_5():
     FAULT line. Now both are safety faults (the demo exits 5); a run inside its limits has none."""
     import numpy as np
 
-    from experiments.lockstep import BilateralScenario
+    from link.scenario import BilateralScenario
     from teleop.demo import _safety_faults, default_scenario_path
     from common.config import load_toml, merge
 
