@@ -266,6 +266,17 @@ def check_endpoints(listen, connect, profile: SecureProfile | None = None, where
                                   f"refuse it. Make the certificates with 'teleop pki init DIR --force --host {h}'")
 
 
+#: what each row of PUBLICATIONS / QUERIES / LIVELINESS grants: (message, flow on the first role's session);
+#: the second role's session gets the same message with the opposite flow (default deny blocks both ends)
+_GRANTS = {
+    "publication": (("put", "egress"), ("declare_subscriber", "ingress")),
+    "query": (("query", "egress"), ("reply", "ingress"), ("declare_queryable", "ingress")),
+    "liveliness": (("liveliness_token", "egress"), ("liveliness_query", "ingress"),
+                   ("declare_liveliness_subscriber", "ingress"), ("reply", "egress")),
+}
+_OPPOSITE = {"egress": "ingress", "ingress": "egress"}
+
+
 def access_rules(role: str, session: str, *, publications=PUBLICATIONS, queries=QUERIES,
                  liveliness=LIVELINESS) -> dict:
     """The ``access_control`` section for ``role``'s session: default deny; per peer role, what it may do."""
@@ -280,36 +291,13 @@ def access_rules(role: str, session: str, *, publications=PUBLICATIONS, queries=
         if key not in lst:
             lst.append(key)
 
-    for suffix, pub, sub in publications:
-        key = base + suffix
-        if role == pub:
-            allow(sub, "egress", "put", key)
-            allow(sub, "ingress", "declare_subscriber", key)
-        if role == sub:
-            allow(pub, "ingress", "put", key)
-            allow(pub, "egress", "declare_subscriber", key)
-    for suffix, querier, answerer in queries:
-        key = base + suffix
-        if role == querier:
-            allow(answerer, "egress", "query", key)
-            allow(answerer, "ingress", "reply", key)
-            allow(answerer, "ingress", "declare_queryable", key)
-        if role == answerer:
-            allow(querier, "ingress", "query", key)
-            allow(querier, "egress", "reply", key)
-            allow(querier, "egress", "declare_queryable", key)
-    for suffix, declarer, observer in liveliness:
-        key = base + suffix
-        if role == declarer:
-            allow(observer, "egress", "liveliness_token", key)
-            allow(observer, "ingress", "liveliness_query", key)
-            allow(observer, "ingress", "declare_liveliness_subscriber", key)
-            allow(observer, "egress", "reply", key)
-        if role == observer:
-            allow(declarer, "ingress", "liveliness_token", key)
-            allow(declarer, "egress", "liveliness_query", key)
-            allow(declarer, "egress", "declare_liveliness_subscriber", key)
-            allow(declarer, "ingress", "reply", key)
+    for kinds, table in (("publication", publications), ("query", queries), ("liveliness", liveliness)):
+        for suffix, first, second in table:
+            for message, flow in _GRANTS[kinds]:
+                if role == first:
+                    allow(second, flow, message, base + suffix)
+                if role == second:
+                    allow(first, _OPPOSITE[flow], message, base + suffix)
     rules, subjects, policies = [], [], []
     for peer in sorted(grants):
         subjects.append({"id": f"cn_{peer}", "cert_common_names": [peer], "link_protocols": ["tls"]})
