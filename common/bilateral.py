@@ -243,7 +243,8 @@ def task_step(p, s, x, f, has_u_prev, u_prev, age_ticks, v_limit, r_dot, has_v, 
         fs += be[j] * f[j]
     sig[n - 1] = fs                                                              # (5.16), (5.25)
     if not started:
-        ssig[:] = sig
+        for k in range(n):
+            ssig[k] = sig[k]
         s[TS_STARTED] = 1.0
     incr = 0.0
     for k in range(n):
@@ -253,7 +254,8 @@ def task_step(p, s, x, f, has_u_prev, u_prev, age_ticks, v_limit, r_dot, has_v, 
             ds = (sig[k] - ssig[k]) / dt
         sdsig[k] = ds
         incr += row[k] * (elapsed * ds + elapsed * (dx if k < n - 1 else p[TL_DF]) * sig[k])   # (5.43)
-    ssig[:] = sig
+    for k in range(n):
+        ssig[k] = sig[k]
     up = u_prev if has_u_prev else su[me]
     u = up - incr
     if u > p[TL_HI]:

@@ -19,6 +19,16 @@ Settings, and why:
 * ``fastmath=False`` and numpy's error model: the same IEEE operations in the same order as the Python
   reading, so the compiled and uncompiled runs agree bit for bit (tests compare them).
 * ``nogil=True``: a kernel never holds the GIL, so Zenoh's and telemetry's threads run beside a loop.
+* no reference counting (numba's ``_nrt=False``) unless the kernel allocates (``@kernel(allocates=True)``):
+  with numba's runtime (NRT) on, every array argument a kernel passes on to another kernel, and every view
+  (``P[o:o + n]``) it makes, costs an atomic increment and decrement through a call into the runtime that LLVM
+  cannot remove (its reference-count pruning gives up on branchy code): ~300 such calls a tick, ~40 % of the
+  fused lockstep loop's compiled time (perf, issue 10). A kernel's arrays all belong to its Python caller,
+  which holds them for the call, so the kernels need no counts; only a kernel that creates an array (the
+  plant's split step and its matrix exponential, a sensor's noise block) must count, and says so. Without the
+  runtime numba refuses to compile an allocation (``np.empty`` and the like fail to type), so a kernel that
+  allocates and does not say so fails loudly at compilation, never at run time. The setting is explicit on
+  every kernel, because numba hands a caller's setting on to the callees that do not set their own.
 
 Debugging: ``NUMBA_DISABLE_JIT=1`` runs every kernel as the plain Python it is written in (slow, but
 steppable in a debugger); numba reads it at import. :data:`JIT_DISABLED` says which mode this process is in.
@@ -93,9 +103,10 @@ _OPTIONS = dict(cache=True, nogil=True, fastmath=False, error_model="numpy")
 _announced = False
 
 
-def kernel(fn=None, **overrides):
-    """Compile ``fn`` with the project's settings (``@kernel`` or ``@kernel(inline="always")``)."""
-    opts = dict(_OPTIONS, **overrides)
+def kernel(fn=None, *, allocates: bool = False, **overrides):
+    """Compile ``fn`` with the project's settings (``@kernel``, ``@kernel(allocates=True)`` for a kernel that
+    creates arrays: it runs with numba's reference counting, see the module's docstring)."""
+    opts = dict(_OPTIONS, _nrt=bool(allocates), **overrides)
     if fn is None:
         return lambda f: numba.njit(**opts)(f)
     return numba.njit(**opts)(fn)

@@ -188,7 +188,7 @@ _PADE13 = (64764752532480000.0, 32382376266240000.0, 7771770303897600.0, 1187353
 _THETA13 = 5.371920351148152
 
 
-@kernel
+@kernel(allocates=True)
 def _matmul(a, b):
     n = a.shape[0]
     c = np.zeros((n, n))
@@ -201,7 +201,7 @@ def _matmul(a, b):
     return c
 
 
-@kernel
+@kernel(allocates=True)
 def expm_small(m):
     """exp(m) of a small dense matrix: scaling and squaring with the (13, 13) Pade approximant (Higham 2005).
     Written with explicit loops (no BLAS/LAPACK), so the compiled and the uncompiled run agree bit for bit;
@@ -300,7 +300,7 @@ def expm_small(m):
     return r
 
 
-@kernel
+@kernel(allocates=True)
 def _advance(p, mode, z, tau):
     """exp(A_mode tau) z (the exact solution of the augmented system over tau)."""
     a = p[P_MATS + mode * 100:P_MATS + (mode + 1) * 100].copy().reshape((_NZ, _NZ))
@@ -335,7 +335,7 @@ def plant_contact_force(p, s, xw1, vw1, xw2, vw2):
     return f
 
 
-@kernel
+@kernel(allocates=True)
 def _crossing_time(p, mode, z, horizon, i):
     """Time in (0, horizon] at which wall i's penetration crosses zero under ``mode`` (Newton, bracketed)."""
     sd = p[P_S1 + i]
@@ -367,7 +367,7 @@ def _crossing_time(p, mode, z, horizon, i):
     return tau
 
 
-@kernel
+@kernel(allocates=True)
 def _split_step(p, mode, x, v, u, f_dev, x_h, v_h, xw1, vw1, xw2, vw2):
     """Integrate one step exactly across contact switches (Newton on the penetration's zero crossing);
     returns (x, v, mode)."""

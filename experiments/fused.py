@@ -199,7 +199,8 @@ def _fused(k0, j0, phase0, k_end, up, now0, dt, latch,
                 if c >= cap_in:
                     return INBOX_FULL, k, dst
                 n = olen[src]
-                ibuf[dst, c, :n] = obuf[src, :n]
+                for i in range(n):
+                    ibuf[dst, c, i] = obuf[src, i]
                 ilen[dst, c] = n
                 icount[dst] = c + 1
             olen[src] = 0

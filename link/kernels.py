@@ -669,15 +669,14 @@ def _rd_uint(frame, p, n):
 
 
 @kernel
-def _rd_f64(frame, p, n, scratch):
+def _rd_f64(frame, p, n):
     """A msgpack float64 at ``p``: (value, next p) or (0.0, -1)."""
     if p + 9 > n or frame[p] != 0xcb:
         return 0.0, -1
     u = np.uint64(0)
     for i in range(8):
         u = (u << np.uint64(8)) | np.uint64(frame[p + 1 + i])
-    scratch[0] = u
-    return scratch.view(np.float64)[0], p + 9
+    return np.uint64(u).view(np.float64), p + 9
 
 
 @kernel
@@ -720,23 +719,22 @@ def wire_decode(frame, expect_tag, ri, rf):
     sent, p = _rd_uint(frame, p, n)
     if p < 0:
         return P_UNDECODED
-    scratch = np.empty(1, np.uint64)
-    t, p = _rd_f64(frame, p, n, scratch)
+    t, p = _rd_f64(frame, p, n)
     if p < 0 or not (t - t == 0.0 and _LO_TIME <= t <= _HI_TIME):
         return P_UNDECODED
-    x, p = _rd_f64(frame, p, n, scratch)
+    x, p = _rd_f64(frame, p, n)
     if p < 0 or not (x - x == 0.0 and -_B_POS <= x <= _B_POS):
         return P_UNDECODED
-    v, p = _rd_f64(frame, p, n, scratch)
+    v, p = _rd_f64(frame, p, n)
     if p < 0 or not (v - v == 0.0 and -_B_VEL <= v <= _B_VEL):
         return P_UNDECODED
-    f, p = _rd_f64(frame, p, n, scratch)
+    f, p = _rd_f64(frame, p, n)
     if p < 0 or not (f - f == 0.0 and -_B_FORCE <= f <= _B_FORCE):
         return P_UNDECODED
     lim = 0.0
     mode = np.int64(0)
     if slave:
-        lim, p = _rd_f64(frame, p, n, scratch)
+        lim, p = _rd_f64(frame, p, n)
         if p < 0 or not (lim - lim == 0.0 and 0.0 <= lim <= _B_LIMIT):
             return P_UNDECODED
         mode, p = _rd_uint(frame, p, n)
@@ -783,9 +781,8 @@ def _wr_uint(buf, p, v):
 
 
 @kernel
-def _wr_f64(buf, p, x, scratch):
-    scratch[0] = x
-    u = scratch.view(np.uint64)[0]
+def _wr_f64(buf, p, x):
+    u = np.float64(x).view(np.uint64)
     buf[p] = 0xcb
     for i in range(8):
         buf[p + 8 - i] = (u >> np.uint64(8 * i)) & np.uint64(0xff)
@@ -828,13 +825,12 @@ def node_write(ni, nf, buf, k, now, pos, vel, force, mode):
     p = _wr_uint(buf, p, ni[N_EPOCH_OWN])
     p = _wr_uint(buf, p, ni[N_SEQ])
     p = _wr_uint(buf, p, k)
-    scratch = np.empty(1, np.float64)
-    p = _wr_f64(buf, p, now, scratch)
-    p = _wr_f64(buf, p, _clamp(pos, 1e4), scratch)
-    p = _wr_f64(buf, p, _clamp(vel, 1e5), scratch)
-    p = _wr_f64(buf, p, _clamp(force, 1e6), scratch)
+    p = _wr_f64(buf, p, now)
+    p = _wr_f64(buf, p, _clamp(pos, 1e4))
+    p = _wr_f64(buf, p, _clamp(vel, 1e5))
+    p = _wr_f64(buf, p, _clamp(force, 1e6))
     if slave:
-        p = _wr_f64(buf, p, nf[F_FLIMIT], scratch)
+        p = _wr_f64(buf, p, nf[F_FLIMIT])
         p = _wr_uint(buf, p, 3 if safe else mode)
     p = _wr_uint(buf, p, flags)
     return p

@@ -290,7 +290,7 @@ def slave_hold_kernel(P, S, tick, brake):
         S[SS_U_IN] = S[SS_U] - S[SS_U_MR]
 
 
-@kernel
+@kernel(allocates=True)
 def slave_refill_noise_kernel(P, S, rng_strain_gauge, rng_load_cell):
     """PEA: draw a sensor's next block of standard normals when its block is used up, from the sensor's own
     ``numpy.random.Generator`` (``side.sg._rng``, ``side.lc._rng``) passed in: what :meth:`SlaveSide.refill_noise`
