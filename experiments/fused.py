@@ -71,6 +71,108 @@ _EV_PYTHON = K.EV_OV_ENTER | K.EV_RESTART_LAW | K.EV_SAFE_ENTER    # as link.nod
 _EMPTY = np.zeros(0, np.uint8)
 
 
+@kernel(inline="always")
+def _node_tick(slave, phase, k, now, dt, latch, ni, nf, qi, qf, P, S, miss, exch, plant_o, traj, hand_kb, alpha, cp,
+               mode_off, rngs, ibuf, ilen, icount, obuf, olen, r_i, r_f, rec):
+    """A node's tick ``k`` (the slave's if ``slave``, else the master's) from ``phase``: DONE, or the code of what
+    the node's Python must do before the tick resumes. Inlined into :func:`_fused` once per node, on that node's
+    own arrays: choosing a node's arrays at run time cost more than the node's policy itself (the arrays'
+    descriptors copied and spilled each tick). Fewer than 30 arguments: beyond, Python passes them as ``*args``,
+    which numba does not inline."""
+    j = 1 if slave else 0
+    hk, hb = hand_kb
+    rng_sg, rng_lc = rngs
+    own_x_slot = SS_X_MEAS if slave else MS_X_MEAS
+    t = k * dt
+    ps = S[plant_o:]
+    if phase == PH_START:
+        # true signals at the start of the tick
+        if slave:
+            rec[R_XS, k] = ps[S_X]
+            xw, vw = trajectory_eval(traj, t)
+            rec[R_FS, k] = plant_contact_force(cp, ps, xw, vw, 0.0, 0.0)
+        else:
+            rec[R_XM, k] = ps[S_X]
+            xh, vh = trajectory_eval(traj, t)
+            rec[R_FM, k] = -(hk * (xh - ps[S_X]) + hb * (vh - ps[S_V]))
+        if miss[k]:
+            ev = K.node_timing(ni, nf, k, True)
+            if ev != 0:
+                r_i[j, 0] = ev
+                return PY_HOLD_EVENTS
+            phase = PH_AFTER_TIMING
+        else:
+            n_in = icount[j]
+            cap = ni[K.N_CAP]
+            if n_in > cap:
+                return PY_GROW_INBOX
+            base = 2 * cap
+            for i in range(n_in):
+                if K.wire_decode(ibuf[j, i, :ilen[j, i]], ni[K.N_EXPECT], qi[base + i, K.H_PAY:],
+                                 qf[base + i]) != K.P_OK:
+                    return BAD_FRAME
+            r = K.node_read(ni, nf, qi, qf, _EMPTY, n_in, k, now, latch[j] != 0, False, S[own_x_slot], alpha)
+            if r[0] < 0:
+                r_i[j, 0] = r[0]
+                return PY_READ
+            icount[j] = 0                              # drained
+            r_i[j, 0], r_i[j, 1], r_i[j, 2], r_i[j, 3] = r[0], r[1], r[2], r[5]
+            r_f[j, 0], r_f[j, 1] = r[3], r[4]
+            if r[0] & (K.EV_NEED_ESTOP | _EV_PYTHON):
+                return PY_EVENTS
+            phase = PH_AFTER_READ
+    if phase == PH_AFTER_TIMING:
+        brake = ni[K.N_OVERLOAD] != 0 and ni[K.N_BRAKE] != 0
+        if slave:
+            slave_hold_kernel(P, S, k, brake)
+        else:
+            master_hold_kernel(P, S, k, brake)
+        olen[j] = 0
+    else:
+        ev = r_i[j, 0]
+        if ev & K.EV_BRAKE:
+            if slave:
+                slave_hold_kernel(P, S, k, True)
+            else:
+                master_hold_kernel(P, S, k, True)
+            x_out = S[SS_X_MEAS] if slave else S[MS_X_MEAS]
+            f_out = S[SS_F_HAT] if slave else S[MS_F_HAT]
+            mode = 3
+        else:
+            has = (ev & K.EV_PEER_NONE) == 0
+            pos = r_f[j, 0] if has else 0.0
+            force = r_f[j, 1] if has else 0.0
+            age = k - r_i[j, 2] if has else 0
+            if slave:
+                slave_refill_noise_kernel(P, S, rng_sg, rng_lc)
+                x_out, f_out, mode = slave_step_kernel(P, S, k, pos, force, age, has)
+            else:
+                x_out, f_out, mode = master_step_kernel(P, S, k, pos, force, age, has)
+        if k % exch == 0:
+            olen[j] = K.node_write(ni, nf, obuf[j], k, now, x_out, 0.0, f_out, mode)
+        else:
+            olen[j] = 0
+    # the records after the step
+    safe = ni[K.N_SAFE] != 0
+    age_rec = float(k - ni[K.N_ARR]) if ni[K.N_HAS_ARR] != 0 else -1.0
+    if slave:
+        rec[R_US, k] = S[SS_U]
+        rec[R_FSH, k] = S[SS_F_HAT]
+        rec[R_OS, k] = 1.0 if ni[K.N_OVERLOAD] != 0 else 0.0
+        rec[R_MODE, k] = 3.0 if safe else (float(int(S[mode_off])) if mode_off >= 0 else 0.0)
+        rec[R_SS, k] = 1.0 if safe else 0.0
+        rec[R_AS, k] = age_rec
+        rec[R_PXS, k], rec[R_PFS, k] = nf[K.F_USED_POS], nf[K.F_USED_F]
+    else:
+        rec[R_UM, k] = S[MS_U]
+        rec[R_FMH, k] = S[MS_F_HAT]
+        rec[R_OM, k] = 1.0 if ni[K.N_OVERLOAD] != 0 else 0.0
+        rec[R_SM, k] = 1.0 if safe else 0.0
+        rec[R_AM, k] = age_rec
+        rec[R_PXM, k], rec[R_PFM, k] = nf[K.F_USED_POS], nf[K.F_USED_F]
+    return DONE
+
+
 @kernel
 def _fused(k0, j0, phase0, k_end, up, now0, dt, latch,
            ni_m, nf_m, qi_m, qf_m, P_m, S_m, miss_m, exch_m, plant_m, hk, hb, hand,
@@ -85,111 +187,20 @@ def _fused(k0, j0, phase0, k_end, up, now0, dt, latch,
         now = now0 + k * dt
         if j == 0:
             rec[R_T, k] = k * dt
-        while j < 2:
-            if up[j] != 0:
-                slave = j == 1
-                ni = ni_s if slave else ni_m
-                nf = nf_s if slave else nf_m
-                qi = qi_s if slave else qi_m
-                qf = qf_s if slave else qf_m
-                P = P_s if slave else P_m
-                S = S_s if slave else S_m
-                miss = miss_s[k] if slave else miss_m[k]
-                exch = exch_s if slave else exch_m
-                alpha = alpha_s if slave else 1.0
-                own_x_slot = SS_X_MEAS if slave else MS_X_MEAS
-                plant_o = plant_s if slave else plant_m
-                traj = wall if slave else hand
-                cp = cp_s
-                t = k * dt
-                ps = S[plant_o:]
-                if phase == PH_START:
-                    # true signals at the start of the tick
-                    if slave:
-                        rec[R_XS, k] = ps[S_X]
-                        xw, vw = trajectory_eval(traj, t)
-                        rec[R_FS, k] = plant_contact_force(cp, ps, xw, vw, 0.0, 0.0)
-                    else:
-                        rec[R_XM, k] = ps[S_X]
-                        xh, vh = trajectory_eval(traj, t)
-                        rec[R_FM, k] = -(hk * (xh - ps[S_X]) + hb * (vh - ps[S_V]))
-                    if miss:
-                        ev = K.node_timing(ni, nf, k, True)
-                        if ev != 0:
-                            r_i[j, 0] = ev
-                            return PY_HOLD_EVENTS, k, j
-                        phase = PH_AFTER_TIMING
-                    else:
-                        n_in = icount[j]
-                        cap = ni[K.N_CAP]
-                        if n_in > cap:
-                            return PY_GROW_INBOX, k, j
-                        base = 2 * cap
-                        for i in range(n_in):
-                            if K.wire_decode(ibuf[j, i, :ilen[j, i]], ni[K.N_EXPECT], qi[base + i, K.H_PAY:],
-                                             qf[base + i]) != K.P_OK:
-                                return BAD_FRAME, k, j
-                        r = K.node_read(ni, nf, qi, qf, _EMPTY, n_in, k, now, latch[j] != 0, False, S[own_x_slot], alpha)
-                        if r[0] < 0:
-                            r_i[j, 0] = r[0]
-                            return PY_READ, k, j
-                        icount[j] = 0                              # drained
-                        r_i[j, 0], r_i[j, 1], r_i[j, 2], r_i[j, 3] = r[0], r[1], r[2], r[5]
-                        r_f[j, 0], r_f[j, 1] = r[3], r[4]
-                        if r[0] & (K.EV_NEED_ESTOP | _EV_PYTHON):
-                            return PY_EVENTS, k, j
-                        phase = PH_AFTER_READ
-                if phase == PH_AFTER_TIMING:
-                    brake = ni[K.N_OVERLOAD] != 0 and ni[K.N_BRAKE] != 0
-                    if slave:
-                        slave_hold_kernel(P, S, k, brake)
-                    else:
-                        master_hold_kernel(P, S, k, brake)
-                    olen[j] = 0
-                else:
-                    ev = r_i[j, 0]
-                    if ev & K.EV_BRAKE:
-                        if slave:
-                            slave_hold_kernel(P, S, k, True)
-                        else:
-                            master_hold_kernel(P, S, k, True)
-                        x_out = S[SS_X_MEAS] if slave else S[MS_X_MEAS]
-                        f_out = S[SS_F_HAT] if slave else S[MS_F_HAT]
-                        mode = 3
-                    else:
-                        has = (ev & K.EV_PEER_NONE) == 0
-                        pos = r_f[j, 0] if has else 0.0
-                        force = r_f[j, 1] if has else 0.0
-                        age = k - r_i[j, 2] if has else 0
-                        if slave:
-                            slave_refill_noise_kernel(P, S, rng_sg, rng_lc)
-                            x_out, f_out, mode = slave_step_kernel(P, S, k, pos, force, age, has)
-                        else:
-                            x_out, f_out, mode = master_step_kernel(P, S, k, pos, force, age, has)
-                    if k % exch == 0:
-                        olen[j] = K.node_write(ni, nf, obuf[j], k, now, x_out, 0.0, f_out, mode)
-                    else:
-                        olen[j] = 0
-                # the records after the step
-                safe = ni[K.N_SAFE] != 0
-                age_rec = float(k - ni[K.N_ARR]) if ni[K.N_HAS_ARR] != 0 else -1.0
-                if slave:
-                    rec[R_US, k] = S[SS_U]
-                    rec[R_FSH, k] = S[SS_F_HAT]
-                    rec[R_OS, k] = 1.0 if ni[K.N_OVERLOAD] != 0 else 0.0
-                    rec[R_MODE, k] = 3.0 if safe else (float(int(S[mode_off])) if mode_off >= 0 else 0.0)
-                    rec[R_SS, k] = 1.0 if safe else 0.0
-                    rec[R_AS, k] = age_rec
-                    rec[R_PXS, k], rec[R_PFS, k] = nf[K.F_USED_POS], nf[K.F_USED_F]
-                else:
-                    rec[R_UM, k] = S[MS_U]
-                    rec[R_FMH, k] = S[MS_F_HAT]
-                    rec[R_OM, k] = 1.0 if ni[K.N_OVERLOAD] != 0 else 0.0
-                    rec[R_SM, k] = 1.0 if safe else 0.0
-                    rec[R_AM, k] = age_rec
-                    rec[R_PXM, k], rec[R_PFM, k] = nf[K.F_USED_POS], nf[K.F_USED_F]
+            if up[0] != 0:
+                code = _node_tick(False, phase, k, now, dt, latch, ni_m, nf_m, qi_m, qf_m, P_m, S_m, miss_m,
+                                  exch_m, plant_m, hand, (hk, hb), 1.0, cp_s, -1, (rng_sg, rng_lc),
+                                  ibuf, ilen, icount, obuf, olen, r_i, r_f, rec)
+                if code != DONE:
+                    return code, k, 0
             phase = PH_START
-            j += 1
+        if up[1] != 0:
+            code = _node_tick(True, phase, k, now, dt, latch, ni_s, nf_s, qi_s, qf_s, P_s, S_s, miss_s,
+                              exch_s, plant_s, wall, (0.0, 0.0), alpha_s, cp_s, mode_off, (rng_sg, rng_lc),
+                              ibuf, ilen, icount, obuf, olen, r_i, r_f, rec)
+            if code != DONE:
+                return code, k, 1
+        phase = PH_START
         j = 0
         # what one side published reaches the other's next read, if that side is running
         for src in range(2):
