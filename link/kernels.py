@@ -161,46 +161,53 @@ H_REL, H_ORD, H_PAY = 0, 1, 2
 
 
 @kernel(inline="always")
-def _h_less(hi, a, b):
-    return hi[a, H_REL] < hi[b, H_REL] or (hi[a, H_REL] == hi[b, H_REL] and hi[a, H_ORD] < hi[b, H_ORD])
+def _key_less(rel_a, ord_a, rel_b, ord_b):
+    """The heap's order: release tick, then order."""
+    return rel_a < rel_b or (rel_a == rel_b and ord_a < ord_b)
 
 
 @kernel(inline="always")
-def _h_swap(hi, hf, a, b):
+def _h_less(hi, a, b):
+    return _key_less(hi[a, H_REL], hi[a, H_ORD], hi[b, H_REL], hi[b, H_ORD])
+
+
+@kernel(inline="always")
+def _h_move(hi, hf, a, b):
+    """Row ``a`` into row ``b``."""
     for c in range(hi.shape[1]):
-        t = hi[a, c]
-        hi[a, c] = hi[b, c]
-        hi[b, c] = t
+        hi[b, c] = hi[a, c]
     for c in range(hf.shape[1]):
-        u = hf[a, c]
-        hf[a, c] = hf[b, c]
-        hf[b, c] = u
+        hf[b, c] = hf[a, c]
 
 
 @kernel(inline="always")
 def _h_push(ls, hi, hf, rel, order, in_i, in_f, m):
     """Queue row ``m`` of the input with release tick ``rel`` (a binary heap on (release, order): the same
-    release order as the Python reading's deque, which is sorted, and its heapq list)."""
+    release order as the Python reading's deque, which is sorted, and its heapq list). Sift-up by moving
+    the parents that sort after the new row down one level, then writing the row into the hole left: the
+    rows end where swapping the new row up would leave them, with half the copies."""
     j = ls[LK_N]
+    ls[LK_N] = j + 1
+    while j > 0:
+        p = (j - 1) >> 1
+        if _key_less(rel, order, hi[p, H_REL], hi[p, H_ORD]):
+            _h_move(hi, hf, p, j)
+            j = p
+        else:
+            break
     hi[j, H_REL] = rel
     hi[j, H_ORD] = order
     for c in range(in_i.shape[1]):
         hi[j, H_PAY + c] = in_i[m, c]
     for c in range(in_f.shape[1]):
         hf[j, c] = in_f[m, c]
-    ls[LK_N] = j + 1
-    while j > 0:
-        p = (j - 1) >> 1
-        if _h_less(hi, j, p):
-            _h_swap(hi, hf, j, p)
-            j = p
-        else:
-            break
 
 
 @kernel(inline="always")
 def _h_pop(ls, hi, hf, out_i, out_f, o):
-    """Move the heap's head into row ``o`` of the output (release, order, payload)."""
+    """Move the heap's head into row ``o`` of the output (release, order, payload). The last row sifts down
+    from the root as a hole (the smaller child moves up while it sorts before the last row, which is then
+    written into the hole): the rows end where swapping it down would leave them, with half the copies."""
     for c in range(hi.shape[1]):
         out_i[o, c] = hi[0, c]
     for c in range(hf.shape[1]):
@@ -209,10 +216,7 @@ def _h_pop(ls, hi, hf, out_i, out_f, o):
     ls[LK_N] = n
     if n == 0:
         return
-    for c in range(hi.shape[1]):
-        hi[0, c] = hi[n, c]
-    for c in range(hf.shape[1]):
-        hf[0, c] = hf[n, c]
+    rel, order = hi[n, H_REL], hi[n, H_ORD]
     j = 0
     while True:
         a = 2 * j + 1
@@ -220,11 +224,12 @@ def _h_pop(ls, hi, hf, out_i, out_f, o):
             break
         b = a + 1
         s = b if (b < n and _h_less(hi, b, a)) else a
-        if _h_less(hi, s, j):
-            _h_swap(hi, hf, s, j)
+        if _key_less(hi[s, H_REL], hi[s, H_ORD], rel, order):
+            _h_move(hi, hf, s, j)
             j = s
         else:
             break
+    _h_move(hi, hf, n, j)
 
 
 @kernel(inline="always")
