@@ -80,7 +80,7 @@ DR_S_SIZE = 6
 ON_BRAKE, ON_COAST, ON_HOLD = range(3)
 
 
-@kernel(inline="always")
+@kernel(forceinline=True)
 def stale_output_k(on_timeout, brake_r, held, stale_ticks, timeout_ticks, velocity, has_emf, emf, limit):
     """The input the drive applies on a tick without a fresh command (:func:`stale_output`)."""
     if stale_ticks <= timeout_ticks or on_timeout == ON_HOLD:
@@ -91,7 +91,7 @@ def stale_output_k(on_timeout, brake_r, held, stale_ticks, timeout_ticks, veloci
     return limit if i > limit else (-limit if i < -limit else i)
 
 
-@kernel(inline="always")
+@kernel(forceinline=True)
 def drive_stale(p, s, velocity):
     """One missed tick: the input to apply (held, or braking/coasting once the watchdog fired)."""
     s[DR_STALE] += 1.0
@@ -105,7 +105,7 @@ def drive_stale(p, s, velocity):
     return u
 
 
-@kernel(inline="always")
+@kernel(forceinline=True)
 def drive_brake(p, s, velocity):
     """A tick on which the side runs no law: the drive acts as if its watchdog had fired."""
     s[DR_STALE] = max(s[DR_STALE], p[DR_TIMEOUT]) + 1.0
@@ -117,7 +117,7 @@ def drive_brake(p, s, velocity):
     return u
 
 
-@kernel(inline="always")
+@kernel(forceinline=True)
 def drive_acted_k(P, o, s):
     """Whether the watchdog has replaced the held command on the ticks since the law's last step (it braked or
     coasted; never with ``on_timeout = "hold"``). ``P[o:]``: the drive's parameter block (read in place: no
@@ -137,7 +137,7 @@ def restart_law_k(S, law_off, law_n, flag_slot, u_slot, u_slot_applied, drive_of
     S[drive_off + DR_LAST] = -1.0
 
 
-@kernel(inline="always")
+@kernel(forceinline=True)
 def drive_resume(s, tick):
     """Ticks since the last law step (1 normally); the law resumes from its own last command."""
     last = s[DR_LAST]

@@ -66,7 +66,7 @@ def pack_trajectory(tr: Trajectory) -> np.ndarray:
     return out
 
 
-@kernel(inline="always")
+@kernel(forceinline=True)
 def trajectory_eval(tr, t):
     """Value and time derivative of the packed trajectory ``tr`` at time ``t`` (s)."""
     k = int(tr[TR_KIND])

@@ -23,7 +23,7 @@ import math
 from common.jit import kernel
 
 
-@kernel(inline="always")
+@kernel(forceinline=True)
 def bouc_wen_advance(alpha, beta, gamma, h, du):
     """Hysteresis voltage after the input changes by ``du`` volts (exact along the jump; module docstring)."""
     if du == 0.0:

@@ -29,6 +29,13 @@ Settings, and why:
   runtime numba refuses to compile an allocation (``np.empty`` and the like fail to type), so a kernel that
   allocates and does not say so fails loudly at compilation, never at run time. The setting is explicit on
   every kernel, because numba hands a caller's setting on to the callees that do not set their own.
+* ``forceinline=False`` unless a kernel asks (``@kernel(forceinline=True)``: LLVM's ``alwaysinline``): a call
+  from one kernel to another passes each array as its whole descriptor (7 words for a vector, 9 for a
+  matrix) on the stack, which for the small per-tick helpers (the link's heap moves, the receiver, the
+  sensors, observers, drive, trajectories, ...) cost more than their work. Inlined by LLVM, after numba
+  compiled the helper once, rather than by numba (``inline="always"``, which retypes the helper's code at
+  every call site: the same speed, ~10-20 % more cold compilation). Explicit on every kernel, as above (a
+  callee inherits a caller's setting otherwise).
 
 Debugging: ``NUMBA_DISABLE_JIT=1`` runs every kernel as the plain Python it is written in (slow, but
 steppable in a debugger); numba reads it at import. :data:`JIT_DISABLED` says which mode this process is in.
@@ -99,13 +106,14 @@ def _cache_dir() -> Path:
 CACHE_DIR = _cache_dir()
 numba.config.CACHE_DIR = str(CACHE_DIR)
 
-_OPTIONS = dict(cache=True, nogil=True, fastmath=False, error_model="numpy")
+_OPTIONS = dict(cache=True, nogil=True, fastmath=False, error_model="numpy", forceinline=False)
 _announced = False
 
 
 def kernel(fn=None, *, allocates: bool = False, **overrides):
-    """Compile ``fn`` with the project's settings (``@kernel``, ``@kernel(allocates=True)`` for a kernel that
-    creates arrays: it runs with numba's reference counting, see the module's docstring)."""
+    """Compile ``fn`` with the project's settings (``@kernel``; ``@kernel(allocates=True)`` for a kernel that
+    creates arrays: it runs with numba's reference counting; ``@kernel(forceinline=True)`` for a small kernel
+    on a hot path: see the module's docstring)."""
     opts = dict(_OPTIONS, _nrt=bool(allocates), **overrides)
     if fn is None:
         return lambda f: numba.njit(**opts)(f)

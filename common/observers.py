@@ -47,7 +47,7 @@ FO_Q1, FO_Q2, FO_I1, FO_I2, FO_Y1, FO_Y2, FO_N = range(7)
 FO_S_SIZE = 7
 
 
-@kernel(inline="always")
+@kernel(forceinline=True)
 def force_observer_step(p, s, q, i_prev):
     """(3.34) the raw external torque from the motion equation at k-1, (3.35) its second-order low-pass;
     returns the force on the environment ``-tau_ext``."""
@@ -140,7 +140,7 @@ class SpeedObserverState:
     resets = _field(SO_RESETS, int)
 
 
-@kernel(inline="always")
+@kernel(forceinline=True)
 def speed_observer_step(p, s, x_meas, i_prev, f_env):
     """The Luenberger observer of :class:`SpeedObserver`; returns ``(v, trusted)``."""
     y = x_meas + p[SO_CENTRE]

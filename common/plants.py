@@ -314,14 +314,14 @@ def _advance(p, mode, z, tau):
     return out
 
 
-@kernel(inline="always")
+@kernel(forceinline=True)
 def _pen(p, i, x, xw):
     """Penetration of wall ``i`` (> 0: in contact); -1 for an absent wall."""
     s = p[P_S1 + i]
     return s * (x - xw) if s != 0.0 else -1.0
 
 
-@kernel(inline="always")
+@kernel(forceinline=True)
 def plant_contact_force(p, s, xw1, vw1, xw2, vw2):
     """Force on the environment (eq. 3.4 sign) of the walls the state penetrates (penetration > 0)."""
     f = 0.0
@@ -401,7 +401,7 @@ def _split_step(p, mode, x, v, u, f_dev, x_h, v_h, xw1, vw1, xw2, vw2):
     return z_end[_X], z_end[_V], mode
 
 
-@kernel(inline="always")
+@kernel(forceinline=True)
 def _friction(p, s, u, f_dev, x_h, v_h, xw1, vw1, xw2, vw2):
     """Coulomb friction force held over the step, and whether the device sticks (Karnopp-style)."""
     fc = p[P_COUL]

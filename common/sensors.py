@@ -34,7 +34,7 @@ class EncoderParams(Params):
         return 2.0 * math.pi / self.counts_per_rev
 
 
-@kernel(inline="always")
+@kernel(forceinline=True)
 def encoder_count_read(res, phase, x_rad):
     """Quantised angle (rad): the count the encoder shows for true angle ``x_rad``, times the resolution."""
     return np.floor(x_rad / res + phase) * res
@@ -82,7 +82,7 @@ NS_BUF = 1
 NS_S_SIZE = NS_BUF + _BLOCK
 
 
-@kernel(inline="always")
+@kernel(forceinline=True)
 def noisy_read(p, s, value):
     """One reading: ``value + bias + std n_k`` (n_k the next standard normal of the block in ``s``), quantised
     to the resolution. The block is refilled outside (:meth:`NoisySensor.refill`) before it runs out; an

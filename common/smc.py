@@ -71,7 +71,7 @@ class SlopeParams(Params):
 SLOPE_CODES = {k: i for i, k in enumerate(SLOPE_KINDS)}
 
 
-@kernel(inline="always")
+@kernel(forceinline=True)
 def slope_d(kind, d0, d1, d2, e_abs):
     """D for error magnitude ``e_abs`` (eq. 3.54); ``kind`` the index in :data:`SLOPE_KINDS`."""
     if kind == 0:

@@ -71,7 +71,7 @@ _EV_PYTHON = K.EV_OV_ENTER | K.EV_RESTART_LAW | K.EV_SAFE_ENTER    # as link.nod
 _EMPTY = np.zeros(0, np.uint8)
 
 
-@kernel(inline="always")
+@kernel(forceinline=True)
 def _node_tick(slave, phase, k, now, dt, latch, ni, nf, qi, qf, P, S, miss, exch, plant_o, traj, hand_kb, alpha, cp,
                mode_off, rngs, ibuf, ilen, icount, obuf, olen, r_i, r_f, rec):
     """A node's tick ``k`` (the slave's if ``slave``, else the master's) from ``phase``: DONE, or the code of what

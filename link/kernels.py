@@ -53,7 +53,7 @@ def rx_reset(rs, seen):
         seen[i] = i + 1          # residue (i + 1) % n != i: no sequence number is marked received
 
 
-@kernel(inline="always")
+@kernel(forceinline=True)
 def rx_offer(rs, seen, retired, epoch, seq, sent, same_sender):
     """Offer one valid message ``(epoch, seq, sent)``; 1 if accepted (it is now the held one), else 0.
 
@@ -129,7 +129,7 @@ def mt_random(mt):
     return (a * 67108864.0 + b) * (1.0 / 9007199254740992.0)
 
 
-@kernel(inline="always")
+@kernel(forceinline=True)
 def _mt_u32(mt):
     i = mt[MT_N]
     if i >= MT_N:
@@ -160,18 +160,18 @@ TICK_EPS = 1e-9
 H_REL, H_ORD, H_PAY = 0, 1, 2
 
 
-@kernel(inline="always")
+@kernel(forceinline=True)
 def _key_less(rel_a, ord_a, rel_b, ord_b):
     """The heap's order: release tick, then order."""
     return rel_a < rel_b or (rel_a == rel_b and ord_a < ord_b)
 
 
-@kernel(inline="always")
+@kernel(forceinline=True)
 def _h_less(hi, a, b):
     return _key_less(hi[a, H_REL], hi[a, H_ORD], hi[b, H_REL], hi[b, H_ORD])
 
 
-@kernel(inline="always")
+@kernel(forceinline=True)
 def _h_move(hi, hf, a, b):
     """Row ``a`` into row ``b``."""
     for c in range(hi.shape[1]):
@@ -180,7 +180,7 @@ def _h_move(hi, hf, a, b):
         hf[b, c] = hf[a, c]
 
 
-@kernel(inline="always")
+@kernel(forceinline=True)
 def _h_push(ls, hi, hf, rel, order, in_i, in_f, m):
     """Queue row ``m`` of the input with release tick ``rel`` (a binary heap on (release, order): the same
     release order as the Python reading's deque, which is sorted, and its heapq list). Sift-up by moving
@@ -203,7 +203,7 @@ def _h_push(ls, hi, hf, rel, order, in_i, in_f, m):
         hf[j, c] = in_f[m, c]
 
 
-@kernel(inline="always")
+@kernel(forceinline=True)
 def _h_pop(ls, hi, hf, out_i, out_f, o):
     """Move the heap's head into row ``o`` of the output (release, order, payload). The last row sifts down
     from the root as a hole (the smaller child moves up while it sorts before the last row, which is then
@@ -232,7 +232,7 @@ def _h_pop(ls, hi, hf, out_i, out_f, o):
     _h_move(hi, hf, n, j)
 
 
-@kernel(inline="always")
+@kernel(forceinline=True)
 def lk_ingest(ls, lf, ow, hi, hf, in_i, in_f, n_in, tick, sch):
     """(``ow``: the outage windows' first and end ticks, flat: first0, end0, first1, ...) Apply outage, loss, duplication and jitter to the ``n_in`` messages (payload rows of ``in_i``/``in_f``)
     sent at ``tick`` and queue the survivors (:func:`link.model._ingest`'s rules and random draws, in its
@@ -325,7 +325,7 @@ def lk_ingest(ls, lf, ow, hi, hf, in_i, in_f, n_in, tick, sch):
     return 0
 
 
-@kernel(inline="always")
+@kernel(forceinline=True)
 def lk_release(ls, hi, hf, tick, out_i, out_f):
     """Pop every queued message due at ``tick`` (release tick <= tick) in release order into the rows of
     ``out_i`` (release, order, payload) / ``out_f``; returns how many."""
@@ -336,7 +336,7 @@ def lk_release(ls, hi, hf, tick, out_i, out_f):
     return n
 
 
-@kernel(inline="always")
+@kernel(forceinline=True)
 def lk_step(ls, lf, ow, hi, hf, in_i, in_f, n_in, tick, sch, out_i, out_f):
     """One tick of the link: -1 if a fault edge is due (the caller adopts the parameters in force, then calls
     again), -2 if the queue must grow, else the number of messages released (rows of ``out_i``/``out_f``)."""
@@ -392,7 +392,7 @@ EV_FAULT_EDGE, EV_GROW, EV_UNDECODED = -1, -2, -3   # nothing done: adopt the li
                                                     # queue / decode the frame in Python, then call again
 
 
-@kernel(nogil=False, inline="always")
+@kernel(nogil=False, forceinline=True)
 def node_timing(ni, nf, k, missed):
     """The overload supervisor (``Node._timing``): count this tick in the miss window and in the safe
     state's time by reason; enter or leave the overload safe state. Returns EV_* bits."""
@@ -436,7 +436,7 @@ def node_timing(ni, nf, k, missed):
     return ev
 
 
-@kernel(inline="always")
+@kernel(forceinline=True)
 def _same_sender(ni, row):
     n = ni[N_PSND_LEN]
     if n == 0 or row[P_SLEN] != n:
@@ -448,7 +448,7 @@ def _same_sender(ni, row):
     return True
 
 
-@kernel(inline="always")
+@kernel(forceinline=True)
 def _offer_rows(ni, nf, ri, rf, n, k, now):
     """Offer ``n`` released payload rows to the receiver in order (rejected frames counted by reason) and keep
     the policy's bookkeeping of accepted ones (``Node._read``)."""
@@ -500,7 +500,7 @@ def _offer_rows(ni, nf, ri, rf, n, k, now):
             ni[N_EST_N] = e + 1
 
 
-@kernel(nogil=False, inline="always")
+@kernel(nogil=False, forceinline=True)
 def node_supervise(ni, nf, k, estop, own_x, alpha):
     """The watchdog, safe state, soft-start blend and re-engagement (``Node._peer_for_side``): what the side's
     law sees of its peer. Returns (EV_* bits, seq, sent tick on this node's clock, position, force, mode);
@@ -645,7 +645,7 @@ MSG_MIN_PAYLOAD, MSG_MAX_FRAME = 13, 512
 _LO_TIME, _HI_TIME, _B_POS, _B_VEL, _B_FORCE, _B_LIMIT = 0.0, 1e10, 1e4, 1e5, 1e6, 1e6
 
 
-@kernel(inline="always")
+@kernel(forceinline=True)
 def _rd_uint(frame, p, n):
     """A msgpack unsigned int (fixint or uint8..uint64 <= 2**63 - 1) at ``p``: (value, next p) or (-1, -1)."""
     if p >= n:
@@ -673,7 +673,7 @@ def _rd_uint(frame, p, n):
     return v, p + 1 + w
 
 
-@kernel(inline="always")
+@kernel(forceinline=True)
 def _rd_f64(frame, p, n):
     """A msgpack float64 at ``p``: (value, next p) or (0.0, -1)."""
     if p + 9 > n or frame[p] != 0xcb:
@@ -762,7 +762,7 @@ def wire_decode(frame, expect_tag, ri, rf):
     return P_OK
 
 
-@kernel(inline="always")
+@kernel(forceinline=True)
 def _wr_uint(buf, p, v):
     """msgpack's shortest encoding of the int ``v`` >= 0 (as msgpack.packb writes a Python int)."""
     if v <= 0x7f:
@@ -785,7 +785,7 @@ def _wr_uint(buf, p, v):
     return p + 1 + w
 
 
-@kernel(inline="always")
+@kernel(forceinline=True)
 def _wr_f64(buf, p, x):
     u = np.float64(x).view(np.uint64)
     buf[p] = 0xcb
@@ -794,7 +794,7 @@ def _wr_f64(buf, p, x):
     return p + 9
 
 
-@kernel(inline="always")
+@kernel(forceinline=True)
 def _clamp(v, bound):
     """A signal the wire format accepts: finite and within +-bound (a non-finite value is sent as 0)."""
     if v != v or v == np.inf or v == -np.inf:

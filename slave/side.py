@@ -75,7 +75,7 @@ from common.smc import HC_MODE, MF_P_SIZE, MF_S_SIZE, SMMRC, smmrc_step
 ARCH_CODES = {"a": 0, "b": 1, "c": 2}
 
 
-@kernel(inline="always")
+@kernel(forceinline=True)
 def limit_reference_k(target, prev, step_prev, lo, hi, max_step, max_dstep):
     """:func:`limit_reference`, compiled."""
     r = lo if target < lo else (hi if target > hi else target)
@@ -135,7 +135,7 @@ SP_HDR = 34
 SS_HDR = 16
 
 
-@kernel(inline="always")
+@kernel(forceinline=True)
 def _limited_peer_position(P, S, xm, x_meas):
     """The master position handed to the law: ``xm`` itself, or the limited reference / alpha."""
     alpha = P[SP_ALPHA]
@@ -152,7 +152,7 @@ def _limited_peer_position(P, S, xm, x_meas):
     return r_lim / alpha
 
 
-@kernel(inline="always")
+@kernel(forceinline=True)
 def _sense_re40(P, S):
     """RE-40: encoder, force observer (3.34)-(3.35), and the speed observer if the device's velocity is capped."""
     ps = int(P[SP_OS_PLANT])
@@ -166,7 +166,7 @@ def _sense_re40(P, S):
     return x_meas, f_hat
 
 
-@kernel(inline="always")
+@kernel(forceinline=True)
 def _apply(P, S, u, xw, vw):
     """Write: the input to the plant (the PEA's amplifier clamps it, then its hysteresis); returns the applied."""
     op, ps = int(P[SP_O_PLANT]), int(P[SP_OS_PLANT])
