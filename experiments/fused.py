@@ -29,14 +29,17 @@ only on rare ticks:
 Not supported: a frame the compiled decoder does not take (never produced by ``node_write``; raises
 RuntimeError), a node with an estop channel (``run_nodes`` has none).
 
-Speed (``python -m bench.fused``, 10 s runs, 2-core machine, warm cache, best of 3): the compiled loop takes
-1.6-1.8 us per tick for both nodes (56-62x real time; the whole call with building the nodes 2.0-2.1 us, 47-50x)
-against ``run_nodes``' 22-23 us (4.4x); the fused kernel compiles cold in ~16-27 s on top of the stack's ~60-70 s.
-Issue 10's 200x (0.5 us per tick) is not reached by driving the existing kernels: the two side kernels alone
-take ~0.36-0.44 us per tick (``bench.core``), ``node_read`` ~0.2 us per node even without a frame,
-``node_write`` and ``wire_decode`` ~0.1 us each per frame, and a perf profile of this loop puts ~40 % of its
-compiled time in numba's ``NRT_incref`` / ``NRT_decref`` (the array views and array arguments of the
-non-inlined kernel calls, mostly inside ``link.kernels`` and the sides).
+Speed (``python -m bench.fused``, 10 s runs, 2-core machine under load, warm cache): the compiled loop takes
+0.44-0.47 us per tick for both nodes in a and b (210-230x real time: issue 10's 200x) and 0.54-0.56 us in c,
+down from 1.56-1.71 us in the same runs before the changes below. What it took (perf, with the JIT code's
+symbols): the kernels run without numba's reference counting (``common.jit``: the NRT_incref/NRT_decref calls
+of array views and array arguments were ~40 % of the loop), the small per-tick helpers are inlined (an array
+argument is a 7-9 word descriptor copied on the stack at every call), each node's tick is :func:`_node_tick`
+inlined on that node's own arrays (choosing arrays per node and tick spilled their descriptors), and the
+link's heap sifts with a hole. What is left is roughly a third each: the two sides' laws and plants,
+``node_read`` (the link model, receiver and supervision), and the records, the wire and the calls between
+them. The whole call (building the sides and nodes in Python
+included) adds ~0.35-0.39 us per tick of a 10 s run.
 """
 
 from __future__ import annotations
@@ -77,8 +80,7 @@ def _node_tick(slave, phase, k, now, dt, latch, ni, nf, qi, qf, P, S, miss, exch
     """A node's tick ``k`` (the slave's if ``slave``, else the master's) from ``phase``: DONE, or the code of what
     the node's Python must do before the tick resumes. Inlined into :func:`_fused` once per node, on that node's
     own arrays: choosing a node's arrays at run time cost more than the node's policy itself (the arrays'
-    descriptors copied and spilled each tick). Fewer than 30 arguments: beyond, Python passes them as ``*args``,
-    which numba does not inline."""
+    descriptors copied and spilled each tick)."""
     j = 1 if slave else 0
     hk, hb = hand_kb
     rng_sg, rng_lc = rngs
