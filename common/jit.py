@@ -27,7 +27,9 @@ Settings, and why:
   which holds them for the call, so the kernels need no counts; only a kernel that creates an array (the
   plant's split step and its matrix exponential, a sensor's noise block) must count, and says so. Without the
   runtime numba refuses to compile an allocation (``np.empty`` and the like fail to type), so a kernel that
-  allocates and does not say so fails loudly at compilation, never at run time. The setting is explicit on
+  allocates and does not say so fails loudly at compilation, never at run time. Not caught: a kernel that is
+  handed an array a callee created (a returned matrix) must count too, or the array is never freed; only
+  the split step's chain returns arrays, and all of it says ``allocates=True``. The setting is explicit on
   every kernel, because numba hands a caller's setting on to the callees that do not set their own.
 * ``forceinline=False`` unless a kernel asks (``@kernel(forceinline=True)``: LLVM's ``alwaysinline``): a call
   from one kernel to another passes each array as its whole descriptor (7 words for a vector, 9 for a
