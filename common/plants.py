@@ -188,7 +188,7 @@ _PADE13 = (64764752532480000.0, 32382376266240000.0, 7771770303897600.0, 1187353
 _THETA13 = 5.371920351148152
 
 
-@kernel
+@kernel(allocates=True)
 def _matmul(a, b):
     n = a.shape[0]
     c = np.zeros((n, n))
@@ -201,7 +201,7 @@ def _matmul(a, b):
     return c
 
 
-@kernel
+@kernel(allocates=True)
 def expm_small(m):
     """exp(m) of a small dense matrix: scaling and squaring with the (13, 13) Pade approximant (Higham 2005).
     Written with explicit loops (no BLAS/LAPACK), so the compiled and the uncompiled run agree bit for bit;
@@ -300,7 +300,7 @@ def expm_small(m):
     return r
 
 
-@kernel
+@kernel(allocates=True)
 def _advance(p, mode, z, tau):
     """exp(A_mode tau) z (the exact solution of the augmented system over tau)."""
     a = p[P_MATS + mode * 100:P_MATS + (mode + 1) * 100].copy().reshape((_NZ, _NZ))
@@ -314,14 +314,14 @@ def _advance(p, mode, z, tau):
     return out
 
 
-@kernel
+@kernel(forceinline=True)
 def _pen(p, i, x, xw):
     """Penetration of wall ``i`` (> 0: in contact); -1 for an absent wall."""
     s = p[P_S1 + i]
     return s * (x - xw) if s != 0.0 else -1.0
 
 
-@kernel
+@kernel(forceinline=True)
 def plant_contact_force(p, s, xw1, vw1, xw2, vw2):
     """Force on the environment (eq. 3.4 sign) of the walls the state penetrates (penetration > 0)."""
     f = 0.0
@@ -335,7 +335,7 @@ def plant_contact_force(p, s, xw1, vw1, xw2, vw2):
     return f
 
 
-@kernel
+@kernel(allocates=True)
 def _crossing_time(p, mode, z, horizon, i):
     """Time in (0, horizon] at which wall i's penetration crosses zero under ``mode`` (Newton, bracketed)."""
     sd = p[P_S1 + i]
@@ -367,7 +367,7 @@ def _crossing_time(p, mode, z, horizon, i):
     return tau
 
 
-@kernel
+@kernel(allocates=True)
 def _split_step(p, mode, x, v, u, f_dev, x_h, v_h, xw1, vw1, xw2, vw2):
     """Integrate one step exactly across contact switches (Newton on the penetration's zero crossing);
     returns (x, v, mode)."""
@@ -401,7 +401,7 @@ def _split_step(p, mode, x, v, u, f_dev, x_h, v_h, xw1, vw1, xw2, vw2):
     return z_end[_X], z_end[_V], mode
 
 
-@kernel
+@kernel(forceinline=True)
 def _friction(p, s, u, f_dev, x_h, v_h, xw1, vw1, xw2, vw2):
     """Coulomb friction force held over the step, and whether the device sticks (Karnopp-style)."""
     fc = p[P_COUL]

@@ -53,7 +53,7 @@ def rx_reset(rs, seen):
         seen[i] = i + 1          # residue (i + 1) % n != i: no sequence number is marked received
 
 
-@kernel
+@kernel(forceinline=True)
 def rx_offer(rs, seen, retired, epoch, seq, sent, same_sender):
     """Offer one valid message ``(epoch, seq, sent)``; 1 if accepted (it is now the held one), else 0.
 
@@ -129,7 +129,7 @@ def mt_random(mt):
     return (a * 67108864.0 + b) * (1.0 / 9007199254740992.0)
 
 
-@kernel
+@kernel(forceinline=True)
 def _mt_u32(mt):
     i = mt[MT_N]
     if i >= MT_N:
@@ -160,47 +160,54 @@ TICK_EPS = 1e-9
 H_REL, H_ORD, H_PAY = 0, 1, 2
 
 
-@kernel
+@kernel(forceinline=True)
+def _key_less(rel_a, ord_a, rel_b, ord_b):
+    """The heap's order: release tick, then order."""
+    return rel_a < rel_b or (rel_a == rel_b and ord_a < ord_b)
+
+
+@kernel(forceinline=True)
 def _h_less(hi, a, b):
-    return hi[a, H_REL] < hi[b, H_REL] or (hi[a, H_REL] == hi[b, H_REL] and hi[a, H_ORD] < hi[b, H_ORD])
+    return _key_less(hi[a, H_REL], hi[a, H_ORD], hi[b, H_REL], hi[b, H_ORD])
 
 
-@kernel
-def _h_swap(hi, hf, a, b):
+@kernel(forceinline=True)
+def _h_move(hi, hf, a, b):
+    """Row ``a`` into row ``b``."""
     for c in range(hi.shape[1]):
-        t = hi[a, c]
-        hi[a, c] = hi[b, c]
-        hi[b, c] = t
+        hi[b, c] = hi[a, c]
     for c in range(hf.shape[1]):
-        u = hf[a, c]
-        hf[a, c] = hf[b, c]
-        hf[b, c] = u
+        hf[b, c] = hf[a, c]
 
 
-@kernel
+@kernel(forceinline=True)
 def _h_push(ls, hi, hf, rel, order, in_i, in_f, m):
     """Queue row ``m`` of the input with release tick ``rel`` (a binary heap on (release, order): the same
-    release order as the Python reading's deque, which is sorted, and its heapq list)."""
+    release order as the Python reading's deque, which is sorted, and its heapq list). Sift-up by moving
+    the parents that sort after the new row down one level, then writing the row into the hole left: the
+    rows end where swapping the new row up would leave them, with half the copies."""
     j = ls[LK_N]
+    ls[LK_N] = j + 1
+    while j > 0:
+        p = (j - 1) >> 1
+        if _key_less(rel, order, hi[p, H_REL], hi[p, H_ORD]):
+            _h_move(hi, hf, p, j)
+            j = p
+        else:
+            break
     hi[j, H_REL] = rel
     hi[j, H_ORD] = order
     for c in range(in_i.shape[1]):
         hi[j, H_PAY + c] = in_i[m, c]
     for c in range(in_f.shape[1]):
         hf[j, c] = in_f[m, c]
-    ls[LK_N] = j + 1
-    while j > 0:
-        p = (j - 1) >> 1
-        if _h_less(hi, j, p):
-            _h_swap(hi, hf, j, p)
-            j = p
-        else:
-            break
 
 
-@kernel
+@kernel(forceinline=True)
 def _h_pop(ls, hi, hf, out_i, out_f, o):
-    """Move the heap's head into row ``o`` of the output (release, order, payload)."""
+    """Move the heap's head into row ``o`` of the output (release, order, payload). The last row sifts down
+    from the root as a hole (the smaller child moves up while it sorts before the last row, which is then
+    written into the hole): the rows end where swapping it down would leave them, with half the copies."""
     for c in range(hi.shape[1]):
         out_i[o, c] = hi[0, c]
     for c in range(hf.shape[1]):
@@ -209,10 +216,7 @@ def _h_pop(ls, hi, hf, out_i, out_f, o):
     ls[LK_N] = n
     if n == 0:
         return
-    for c in range(hi.shape[1]):
-        hi[0, c] = hi[n, c]
-    for c in range(hf.shape[1]):
-        hf[0, c] = hf[n, c]
+    rel, order = hi[n, H_REL], hi[n, H_ORD]
     j = 0
     while True:
         a = 2 * j + 1
@@ -220,14 +224,15 @@ def _h_pop(ls, hi, hf, out_i, out_f, o):
             break
         b = a + 1
         s = b if (b < n and _h_less(hi, b, a)) else a
-        if _h_less(hi, s, j):
-            _h_swap(hi, hf, s, j)
+        if _key_less(hi[s, H_REL], hi[s, H_ORD], rel, order):
+            _h_move(hi, hf, s, j)
             j = s
         else:
             break
+    _h_move(hi, hf, n, j)
 
 
-@kernel
+@kernel(forceinline=True)
 def lk_ingest(ls, lf, ow, hi, hf, in_i, in_f, n_in, tick, sch):
     """(``ow``: the outage windows' first and end ticks, flat: first0, end0, first1, ...) Apply outage, loss, duplication and jitter to the ``n_in`` messages (payload rows of ``in_i``/``in_f``)
     sent at ``tick`` and queue the survivors (:func:`link.model._ingest`'s rules and random draws, in its
@@ -320,7 +325,7 @@ def lk_ingest(ls, lf, ow, hi, hf, in_i, in_f, n_in, tick, sch):
     return 0
 
 
-@kernel
+@kernel(forceinline=True)
 def lk_release(ls, hi, hf, tick, out_i, out_f):
     """Pop every queued message due at ``tick`` (release tick <= tick) in release order into the rows of
     ``out_i`` (release, order, payload) / ``out_f``; returns how many."""
@@ -331,7 +336,7 @@ def lk_release(ls, hi, hf, tick, out_i, out_f):
     return n
 
 
-@kernel
+@kernel(forceinline=True)
 def lk_step(ls, lf, ow, hi, hf, in_i, in_f, n_in, tick, sch, out_i, out_f):
     """One tick of the link: -1 if a fault edge is due (the caller adopts the parameters in force, then calls
     again), -2 if the queue must grow, else the number of messages released (rows of ``out_i``/``out_f``)."""
@@ -387,7 +392,7 @@ EV_FAULT_EDGE, EV_GROW, EV_UNDECODED = -1, -2, -3   # nothing done: adopt the li
                                                     # queue / decode the frame in Python, then call again
 
 
-@kernel(nogil=False)
+@kernel(nogil=False, forceinline=True)
 def node_timing(ni, nf, k, missed):
     """The overload supervisor (``Node._timing``): count this tick in the miss window and in the safe
     state's time by reason; enter or leave the overload safe state. Returns EV_* bits."""
@@ -431,7 +436,7 @@ def node_timing(ni, nf, k, missed):
     return ev
 
 
-@kernel
+@kernel(forceinline=True)
 def _same_sender(ni, row):
     n = ni[N_PSND_LEN]
     if n == 0 or row[P_SLEN] != n:
@@ -443,7 +448,7 @@ def _same_sender(ni, row):
     return True
 
 
-@kernel
+@kernel(forceinline=True)
 def _offer_rows(ni, nf, ri, rf, n, k, now):
     """Offer ``n`` released payload rows to the receiver in order (rejected frames counted by reason) and keep
     the policy's bookkeeping of accepted ones (``Node._read``)."""
@@ -495,7 +500,7 @@ def _offer_rows(ni, nf, ri, rf, n, k, now):
             ni[N_EST_N] = e + 1
 
 
-@kernel(nogil=False)
+@kernel(nogil=False, forceinline=True)
 def node_supervise(ni, nf, k, estop, own_x, alpha):
     """The watchdog, safe state, soft-start blend and re-engagement (``Node._peer_for_side``): what the side's
     law sees of its peer. Returns (EV_* bits, seq, sent tick on this node's clock, position, force, mode);
@@ -640,7 +645,7 @@ MSG_MIN_PAYLOAD, MSG_MAX_FRAME = 13, 512
 _LO_TIME, _HI_TIME, _B_POS, _B_VEL, _B_FORCE, _B_LIMIT = 0.0, 1e10, 1e4, 1e5, 1e6, 1e6
 
 
-@kernel
+@kernel(forceinline=True)
 def _rd_uint(frame, p, n):
     """A msgpack unsigned int (fixint or uint8..uint64 <= 2**63 - 1) at ``p``: (value, next p) or (-1, -1)."""
     if p >= n:
@@ -668,16 +673,15 @@ def _rd_uint(frame, p, n):
     return v, p + 1 + w
 
 
-@kernel
-def _rd_f64(frame, p, n, scratch):
+@kernel(forceinline=True)
+def _rd_f64(frame, p, n):
     """A msgpack float64 at ``p``: (value, next p) or (0.0, -1)."""
     if p + 9 > n or frame[p] != 0xcb:
         return 0.0, -1
     u = np.uint64(0)
     for i in range(8):
         u = (u << np.uint64(8)) | np.uint64(frame[p + 1 + i])
-    scratch[0] = u
-    return scratch.view(np.float64)[0], p + 9
+    return np.uint64(u).view(np.float64), p + 9
 
 
 @kernel
@@ -720,23 +724,22 @@ def wire_decode(frame, expect_tag, ri, rf):
     sent, p = _rd_uint(frame, p, n)
     if p < 0:
         return P_UNDECODED
-    scratch = np.empty(1, np.uint64)
-    t, p = _rd_f64(frame, p, n, scratch)
+    t, p = _rd_f64(frame, p, n)
     if p < 0 or not (t - t == 0.0 and _LO_TIME <= t <= _HI_TIME):
         return P_UNDECODED
-    x, p = _rd_f64(frame, p, n, scratch)
+    x, p = _rd_f64(frame, p, n)
     if p < 0 or not (x - x == 0.0 and -_B_POS <= x <= _B_POS):
         return P_UNDECODED
-    v, p = _rd_f64(frame, p, n, scratch)
+    v, p = _rd_f64(frame, p, n)
     if p < 0 or not (v - v == 0.0 and -_B_VEL <= v <= _B_VEL):
         return P_UNDECODED
-    f, p = _rd_f64(frame, p, n, scratch)
+    f, p = _rd_f64(frame, p, n)
     if p < 0 or not (f - f == 0.0 and -_B_FORCE <= f <= _B_FORCE):
         return P_UNDECODED
     lim = 0.0
     mode = np.int64(0)
     if slave:
-        lim, p = _rd_f64(frame, p, n, scratch)
+        lim, p = _rd_f64(frame, p, n)
         if p < 0 or not (lim - lim == 0.0 and 0.0 <= lim <= _B_LIMIT):
             return P_UNDECODED
         mode, p = _rd_uint(frame, p, n)
@@ -759,7 +762,7 @@ def wire_decode(frame, expect_tag, ri, rf):
     return P_OK
 
 
-@kernel
+@kernel(forceinline=True)
 def _wr_uint(buf, p, v):
     """msgpack's shortest encoding of the int ``v`` >= 0 (as msgpack.packb writes a Python int)."""
     if v <= 0x7f:
@@ -782,17 +785,16 @@ def _wr_uint(buf, p, v):
     return p + 1 + w
 
 
-@kernel
-def _wr_f64(buf, p, x, scratch):
-    scratch[0] = x
-    u = scratch.view(np.uint64)[0]
+@kernel(forceinline=True)
+def _wr_f64(buf, p, x):
+    u = np.float64(x).view(np.uint64)
     buf[p] = 0xcb
     for i in range(8):
         buf[p + 8 - i] = (u >> np.uint64(8 * i)) & np.uint64(0xff)
     return p + 9
 
 
-@kernel
+@kernel(forceinline=True)
 def _clamp(v, bound):
     """A signal the wire format accepts: finite and within +-bound (a non-finite value is sent as 0)."""
     if v != v or v == np.inf or v == -np.inf:
@@ -828,13 +830,12 @@ def node_write(ni, nf, buf, k, now, pos, vel, force, mode):
     p = _wr_uint(buf, p, ni[N_EPOCH_OWN])
     p = _wr_uint(buf, p, ni[N_SEQ])
     p = _wr_uint(buf, p, k)
-    scratch = np.empty(1, np.float64)
-    p = _wr_f64(buf, p, now, scratch)
-    p = _wr_f64(buf, p, _clamp(pos, 1e4), scratch)
-    p = _wr_f64(buf, p, _clamp(vel, 1e5), scratch)
-    p = _wr_f64(buf, p, _clamp(force, 1e6), scratch)
+    p = _wr_f64(buf, p, now)
+    p = _wr_f64(buf, p, _clamp(pos, 1e4))
+    p = _wr_f64(buf, p, _clamp(vel, 1e5))
+    p = _wr_f64(buf, p, _clamp(force, 1e6))
     if slave:
-        p = _wr_f64(buf, p, nf[F_FLIMIT], scratch)
+        p = _wr_f64(buf, p, nf[F_FLIMIT])
         p = _wr_uint(buf, p, 3 if safe else mode)
     p = _wr_uint(buf, p, flags)
     return p
