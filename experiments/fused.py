@@ -227,11 +227,13 @@ def _fused(k0, j0, phase0, k_end, up, now0, dt, latch,
 
 
 def _longest_run(miss: np.ndarray) -> int:
-    best = run = 0
-    for v in miss:
-        run = run + 1 if v else 0
-        best = max(best, run)
-    return best
+    """The longest run of consecutive True values (0 for none), without a Python loop over the ticks (that
+    loop took 30 ms of a 10 s run's 150, twice per run)."""
+    m = np.asarray(miss, bool)
+    if not m.any():
+        return 0
+    edges = np.flatnonzero(np.diff(np.concatenate(([0], m.view(np.int8), [0]))))   # run starts, ends alternate
+    return int(np.max(edges[1::2] - edges[::2]))
 
 
 def run_nodes_fused(sc, miss_master: np.ndarray | None = None, miss_slave: np.ndarray | None = None, *,

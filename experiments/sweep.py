@@ -900,6 +900,14 @@ def report_md(base: BilateralScenario, recs: list[dict], meta: dict) -> str:
         L.append("")
         L.append(" ".join(f"[{p}]({p})" for p in meta["plots"]))
         L.append("")
+    same = constant_metrics(recs, metric_keys)
+    if same and len(recs) > 1:
+        L.append("## The same in every run (not plotted)")
+        L.append("")
+        L.append(", ".join(f"`{k}` = {_cell(v, _shown_unit(units.get(k))[1])}"
+                           f"{' ' + _shown_unit(units.get(k))[0] if units.get(k) and not isinstance(v, bool) else ''}"
+                           for k, v in same.items()))
+        L.append("")
     return "\n".join(L)
 
 
@@ -995,14 +1003,26 @@ def summary_table(recs: list[dict]) -> str:
 
 
 def _plots(out: Path, recs: list[dict], meta: dict, executor: _cf.Executor | None = None) -> list[str]:
-    """One PNG per metric against delay (symlog x), one line per architecture and loss; returns the names."""
-    jobs = [(str(out), k, recs, meta) for k in meta.get("metrics", [])]
+    """One PNG per metric that varies across the runs (:func:`constant_metrics` are stated in report.md
+    instead), against delay (symlog x), one line per architecture, loss and --vary case; returns the names."""
+    same = constant_metrics(recs, meta.get("metrics", []))
+    jobs = [(str(out), k, recs, meta) for k in meta.get("metrics", []) if k not in same]
     if executor is not None:
         try:
             return [name for name in executor.map(_plot_metric, jobs) if name]
         except _cf.process.BrokenProcessPool:  # a worker died during the runs: draw here instead
             pass
     return [name for name in map(_plot_metric, jobs) if name]
+
+
+def constant_metrics(recs: list[dict], keys: Sequence[str]) -> dict[str, Any]:
+    """The metrics with one value in every run (e.g. the force limit): ``key -> value``."""
+    out: dict[str, Any] = {}
+    for k in keys:
+        vals = {json.dumps(r.get(k), sort_keys=True) for r in recs}
+        if recs and len(vals) == 1:
+            out[k] = recs[0].get(k)
+    return out
 
 
 def _plot_metric(job: tuple[str, str, list[dict], dict]) -> str | None:

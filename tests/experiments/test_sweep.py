@@ -74,9 +74,17 @@ def test_cli_writes_every_file(cli_run):
     # one PNG per metric, real PNG files
     metric_keys = [k for k in recs[0] if k not in sweep.POINT_COLUMNS + sweep.TAIL_COLUMNS]
     assert metric_keys and "stable" in metric_keys
+    # one PNG per metric that varies across the runs; the constant ones (the force limit, ...) are stated in
+    # report.md instead of drawn as flat lines
+    varies = {k for k in metric_keys if len({json.dumps(r[k]) for r in recs}) > 1}
+    assert "force_limit" in metric_keys and "force_limit" not in varies and "rms_position_error" in varies
     for k in metric_keys:
-        assert (out / f"{k}.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+        if k in varies:
+            assert (out / f"{k}.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+        else:
+            assert not (out / f"{k}.png").exists(), k
     report = (out / "report.md").read_text(encoding="utf-8")
+    assert "## The same in every run (not plotted)" in report and "`force_limit` = 30 mN·m" in report
     assert "Stability boundary" in report and "[mrad]" in report and "on 1 worker" in report
     for a in ARCHS:
         assert f"## Architecture {a}" in report
