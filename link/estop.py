@@ -12,7 +12,8 @@ Command frame (key ``teleop/<session>/estop``, :func:`estop_key`; or a datagram 
     it the same way). ``event_id`` (int, ``[1, 2**63 - 1]``) names one stop or clear; the tool takes it from
     ``time.time_ns()`` when the user acts, so a later command has a greater id and supersedes an earlier one.
     ``command`` is :data:`STOP` (1) or :data:`CLEAR` (2). ``issued_s`` is the issuer's ``CLOCK_MONOTONIC``
-    when the user acted (s, ``[0, 1e10]``; on one host it gives each side's reaction latency). ``repeat``
+    when the user acted (s, ``[0, 1e10]``; on one host it gives each side's reaction latency; 0 means "not on
+    this clock": a stop file older than the host's boot, and no latency is logged for it). ``repeat``
     counts re-sends of the same event (``[0, 2**31 - 1]``). :func:`decode_estop` checks all of it and raises
     :class:`common.messages.DecodeError` with a reason of :data:`common.messages.REASONS`; bad frames are
     counted by reason, never raised into the loop.
@@ -382,14 +383,16 @@ class EstopLatch:
             self.events.append({"tick": tick, "kind": kind, "source": source, "event_id": event_id,
                                 "sender": sender, "latency_ms": latency_ms})
 
-    def offer(self, cmd: EstopCommand, frame: bytes | None, tick: int, now_s: float) -> bool:
-        """Apply ``cmd`` if it is newer than the last command applied; True if it was applied."""
+    def offer(self, cmd: EstopCommand, frame: bytes | None, tick: int, now_s: float,
+              latency_known: bool = True) -> bool:
+        """Apply ``cmd`` if it is newer than the last command applied; True if it was applied.
+        ``latency_known=False``: the command's issue time is not on this clock (an event logs no latency)."""
         if cmd.event_id <= self.event_id:
             return False
         self.event_id = cmd.event_id
         self.frame = frame
         latency = (now_s - cmd.issued_s) * 1e3
-        latency_ms = latency if 0.0 <= latency < 1e7 else None   # another host's clock: meaningless
+        latency_ms = latency if latency_known and cmd.issued_s > 0.0 and 0.0 <= latency < 1e7 else None   # another host's clock: meaningless
         if cmd.command == STOP:
             if not self.active:
                 self.active = True
@@ -523,9 +526,9 @@ class Estop:
         self._apply(msg, bytes(f), tick, now_s)
         self._ack(msg, addr)
 
-    def _apply(self, msg: EstopCommand, frame: bytes, tick: int, now_s: float) -> None:
+    def _apply(self, msg: EstopCommand, frame: bytes, tick: int, now_s: float, latency_known: bool = True) -> None:
         """Offer ``msg`` to the latch; forward it when it was applied."""
-        if self.latch.offer(msg, frame, tick, now_s):
+        if self.latch.offer(msg, frame, tick, now_s, latency_known):
             self._applied_at_s = now_s
             self.forwarded += 1
             if self.channel is not None:
@@ -539,6 +542,9 @@ class Estop:
         must supersede (a refused clear)."""
         try:
             age_s = max(0.0, (time.time_ns() - st.st_mtime_ns) * 1e-9)   # mtime: the wall clock
+            # a file older than this clock's origin (the host booted since it was written) cannot be placed
+            # on it: the stop is sent as issued at 0 ("not on this clock"), and no latency is logged for it
+            on_clock = after or now_s - age_s > 0.0
             issued = min(max(0.0, now_s - age_s), 1e10) if not after else min(now_s, 1e10)
             eid = min(max(int(st.st_mtime_ns), self.latch.event_id + 1, after + 1, 1), _U63)
             cmd = EstopCommand(sender=FILE_SENDER_PREFIX + (self.name or "side"), event_id=eid, command=STOP,
@@ -547,7 +553,7 @@ class Estop:
         except Exception:       # cannot happen for a valid name; the loop must not die of it
             return
         self.file_stops += 1
-        self._apply(cmd, frame, tick, now_s)
+        self._apply(cmd, frame, tick, now_s, latency_known=bool(on_clock))
 
     def _ack(self, msg: EstopCommand, addr) -> None:
         """Tell the sender (``addr``: local socket address, None: Zenoh) what this side now holds."""

@@ -460,11 +460,14 @@ class LoadHarness:
         self.viewer_url = url
 
     def _viewer_failed(self, what: str) -> LoadError:
-        tail = _log_tail(self._viewer_log or "")
-        hint = _HINT_NO_GPU if any(s in tail for s in ("render context", "R32Float", "graphics adapter",
-                                                       "lacking some abilities")) else ""
-        return LoadError(f"viewer: {what}" + (f"; {hint}" if hint else "") + (f". Its log ends: {tail}" if tail
-                                                                               else ""))
+        # the cause is a panic line above a stack trace of 25+ lines: look for it in the whole end of the log
+        log = _log_tail(self._viewer_log or "", lines=400)
+        hint = _HINT_NO_GPU if any(s in log for s in ("render context", "R32Float", "graphics adapter",
+                                                      "lacking some abilities")) else ""
+        panic = next((ln.strip() for ln in log.splitlines() if "panicked at" in ln), "")
+        tail = "\n".join(log.splitlines()[-12:])
+        return LoadError(f"viewer: {what}" + (f"; {hint}" if hint else "") + (f" ({panic})" if panic else "")
+                         + (f". Its log ends: {tail}" if tail else ""))
 
     def _wait_viewer(self, pid: int, port: int, url: str) -> None:
         """Until the viewer listens on its port and answers a request (its UI loop then runs and draws)."""

@@ -704,6 +704,31 @@ def test_a_stop_file_left_from_an_earlier_run_starts_the_side_stopped_and_says_s
     assert os.path.exists(path)                           # a side's end never removes the stop file
 
 
+@pytest.mark.parametrize("before_boot", [False, True], ids=["1 min old", "older than the boot"])
+def test_a_stop_file_from_before_the_sides_clock_began_logs_no_latency(sock_dir, before_boot):
+    """A file a minute old gives its age as the latency; one older than CLOCK_MONOTONIC's origin (written
+    before the host booted: a fresh CI machine) cannot be placed on the clock and logs none (it once logged the
+    time since boot, 314 s, as the stop's latency)."""
+    from link.estop import stop_file_path
+    os.makedirs(sock_dir, mode=0o700)
+    path = stop_file_path("loc2", sock_dir)
+    with open(path, "w"):
+        pass
+    age_s = time.monotonic() + 60.0 if before_boot else 60.0
+    old = time.time() - age_s
+    os.utime(path, (old, old))
+    e = open_side_estop("loc2", "slave", None, None, directory=sock_dir)
+    try:
+        assert e.poll(0) and e.latch.active
+        lat = e.summary()["events"][0]["latency_ms"]
+        if before_boot:
+            assert lat is None
+        else:
+            assert lat == pytest.approx(60e3, abs=2e3)
+    finally:
+        e.close()
+
+
 def test_a_bad_stop_file_path_gives_a_clear_warning_or_error_and_never_breaks_the_poll(sock_dir, tmp_path, capsys):
     """A directory at the stop path counts as a stop (with a warning); the clear refuses it with one line and
     exit 1 until it is removed; another user's file is ignored and counted; a directory that cannot be used
