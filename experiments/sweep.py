@@ -42,7 +42,11 @@ Execution
 Outputs in the run folder (:func:`write_outputs`): ``results.json`` and ``results.csv`` (one row per run:
 ``arch, delay_ms, loss, duration_s, seed``, every metric, ``error``, ``wall_time_s``; non-finite values as
 JSON ``null`` / an empty CSV cell), ``report.md``, one ``<metric>.png`` per metric, ``scenario.toml`` (the base
-scenario) and ``sweep.json`` (grid, workers, timing, commit, versions, units).
+scenario) and ``sweep.json`` (grid, workers, timing, commit, versions, units); ``sweep-plan.json`` (the grid
+as given and every point with its seed, written before the first run) and ``runs.jsonl`` (a line per run as it
+finishes).  Ctrl-C writes the finished runs (``sweep.json``: ``interrupted``) and raises
+:class:`SweepInterrupted`; :func:`resume_sweep` (``teleop sweep --resume DIR``) runs only the points missing
+from ``runs.jsonl`` and writes what an uninterrupted sweep writes.
 """
 
 from __future__ import annotations
@@ -84,7 +88,9 @@ __all__ = [
     "grid_points",
     "point_scenario",
     "point_seed",
+    "resume_sweep",
     "run_sweep",
+    "SweepInterrupted",
     "start_method",
     "summary_table",
     "write_outputs",
@@ -538,30 +544,142 @@ def _kill(ex: _cf.ProcessPoolExecutor | None) -> None:
 
 
 def _execute(base: BilateralScenario, tasks: list[tuple], ex: _cf.ProcessPoolExecutor | None,
-             progress: Progress) -> dict[int, tuple[dict, dict]]:
-    """Run the tasks; ``index -> (record, units)``."""
-    out: dict[int, tuple[dict, dict]] = {}
+             progress: Progress, out: dict[int, tuple[dict, dict]] | None = None,
+             journal: "Journal | None" = None) -> dict[int, tuple[dict, dict]]:
+    """Run the tasks into ``out`` (``index -> (record, units)``, filled as runs finish, so that a caller
+    interrupted by Ctrl-C still holds the finished ones), each also appended to ``journal``."""
+    out = {} if out is None else out
+
+    def done(task: tuple, rec: dict, units: dict) -> None:
+        out[task[0]] = (rec, units)
+        if journal is not None:
+            journal.append(task, rec, units)
+        progress.update()
+
     if ex is None:
         global _base
         saved, _base = _base, base
         try:
             for task in tasks:
-                i, rec, units = _run_point(task)
-                out[i] = (rec, units)
-                progress.update()
+                _, rec, units = _run_point(task)
+                done(task, rec, units)
         finally:
             _base = saved
         return out
-    futs = {ex.submit(_run_point, t): t[0] for t in tasks}
+    futs = {ex.submit(_run_point, t): t for t in tasks}
     for fut in _cf.as_completed(futs):
-        i = futs[fut]
         try:
             _, rec, units = fut.result()
         except Exception as e:  # noqa: BLE001 -- a dead worker (BrokenProcessPool) or a pickling error
             rec, units = _failed(f"{type(e).__name__}: {e}".strip()), {}
-        out[i] = (rec, units)
-        progress.update()
+        done(futs[fut], rec, units)
     return out
+
+
+# ----------------------------------------------------------------------------------------------------
+# the journal: runs kept as they finish, and --resume
+
+#: The run folder's files that let a sweep go on: the plan (grid and points) and one line per finished run.
+PLAN_FILE = "sweep-plan.json"
+JOURNAL_FILE = "runs.jsonl"
+
+
+class SweepInterrupted(KeyboardInterrupt):
+    """Ctrl-C during the runs: the finished ones are written (``done`` of ``total``) into ``out``."""
+
+    def __init__(self, done: int, total: int, out: Path | None) -> None:
+        super().__init__(f"interrupted after {done} of {total} runs")
+        self.done, self.total, self.out = done, total, out
+
+
+def _point_json(pt: tuple) -> list:
+    arch, delay, loss, case, seed = pt
+    return [arch, delay, loss, [list(kv) for kv in case], seed]
+
+
+def write_plan(out: Path, base: BilateralScenario, archs: Sequence[str], delays_ms: Sequence[float],
+               losses: Sequence[float], vary: Sequence[tuple[str, Sequence[str]]], pts: list[tuple]) -> None:
+    """The sweep's plan (its grid as given and every point with its seed) and its base scenario, written
+    before the first run, so that ``teleop sweep --resume DIR`` can rebuild exactly this grid."""
+    _write_text(out / PLAN_FILE, json.dumps({
+        "format": 1, "archs": list(archs), "delays_ms": [float(d) for d in delays_ms],
+        "losses": [float(x) for x in losses], "vary": [[k, list(v)] for k, v in vary],
+        "points": [_point_json(p) for p in pts]}, indent=1) + "\n")
+    _write_scenario(out, base)
+
+
+class Journal:
+    """``runs.jsonl``: one JSON line per finished run (``{"i", "point", "record", "units"}``), flushed at once,
+    so that Ctrl-C, a killed sweep or a crash keeps every run that ended."""
+
+    def __init__(self, path: Path) -> None:
+        self.path = Path(path)
+        self._f = open(self.path, "a", encoding="utf-8")
+
+    def append(self, task: tuple, rec: dict, units: dict) -> None:
+        i, arch, delay, loss, case, seed = task
+        line = json.dumps({"i": i, "point": _point_json((arch, delay, loss, case, seed)),
+                           "record": to_jsonable(rec), "units": units}, allow_nan=False, ensure_ascii=False)
+        self._f.write(line + "\n")
+        self._f.flush()
+
+    def close(self) -> None:
+        self._f.close()
+
+
+def read_resume(out: Path) -> tuple[BilateralScenario, dict, dict[int, tuple[dict, dict]], list[str]]:
+    """What ``--resume DIR`` goes on from: the base scenario, the plan, the runs already finished
+    (``index -> (record, units)``) and warnings (a torn last line, a duplicate).  Raises :class:`ConfigError`
+    naming the file and the problem for a folder that is not a sweep's, or whose runs do not match its plan."""
+    from common.config import load_toml, merge
+
+    out = Path(out)
+    plan_path = out / PLAN_FILE
+    if not out.is_dir():
+        raise ConfigError(f"--resume {out}: not a directory")
+    if not plan_path.is_file():
+        raise ConfigError(f"--resume {out}: no {PLAN_FILE} (not a sweep folder, or one written before sweeps "
+                          f"kept a plan)")
+    try:
+        plan = json.loads(plan_path.read_text(encoding="utf-8"))
+        if plan.get("format") != 1 or not isinstance(plan.get("points"), list):
+            raise ValueError("unknown format")
+    except (OSError, ValueError) as e:
+        raise ConfigError(f"{plan_path}: not a sweep plan ({e})") from None
+    try:
+        base = merge(BilateralScenario(), load_toml(out / "scenario.toml"))
+    except ConfigError as e:
+        raise ConfigError(f"{out / 'scenario.toml'}: {e}") from None
+    vary = [(str(k), tuple(str(v) for v in vals)) for k, vals in plan.get("vary", [])]
+    pts = check_grid(base, plan["archs"], plan["delays_ms"], plan["losses"], vary)
+    if [_point_json(p) for p in pts] != plan["points"]:
+        raise ConfigError(f"{plan_path}: this version derives other points or seeds from the plan's grid; "
+                          f"start the sweep afresh")
+    done: dict[int, tuple[dict, dict]] = {}
+    warnings: list[str] = []
+    jpath = out / JOURNAL_FILE
+    lines = jpath.read_text(encoding="utf-8").splitlines() if jpath.is_file() else []
+    for n, line in enumerate(lines, 1):
+        try:
+            row = json.loads(line)
+        except ValueError as e:
+            if n == len(lines):   # the last line of a sweep killed while writing it
+                warnings.append(f"{jpath}: line {n} is incomplete ({e}); that run is done again")
+                continue
+            raise ConfigError(f"{jpath}: line {n}: not JSON ({e})") from None
+        try:
+            i = int(row["i"])
+            if not 0 <= i < len(pts) or row["point"] != plan["points"][i]:
+                raise ValueError(f"run {i} is not the plan's point {i}")
+            rec, units = dict(row["record"]), dict(row["units"])
+        except KeyError as e:
+            raise ConfigError(f"{jpath}: line {n}: no {e.args[0]!r} field") from None
+        except (ValueError, TypeError) as e:
+            raise ConfigError(f"{jpath}: line {n}: {e}") from None
+        if i in done:
+            warnings.append(f"{jpath}: line {n}: run {i} is there twice; the later is kept")
+        done[i] = (rec, units)
+    return base, plan, done, warnings
 
 
 def _records(base: BilateralScenario, pts: list[tuple], results: dict[int, tuple[dict, dict]]
@@ -569,7 +687,8 @@ def _records(base: BilateralScenario, pts: list[tuple], results: dict[int, tuple
     """Records in grid order with the same columns each (null where a run has no value)."""
     metric_keys: list[str] = []
     units: dict[str, str] = {}
-    for i in range(len(pts)):
+    idx = sorted(results)          # all of them, or those finished before an interruption
+    for i in idx:
         rec, u = results[i]
         for k in rec:
             if k not in TAIL_COLUMNS and k not in metric_keys:
@@ -577,10 +696,11 @@ def _records(base: BilateralScenario, pts: list[tuple], results: dict[int, tuple
         for k, v in u.items():
             units.setdefault(k, v)
     # keys of successful runs first (metrics()'s own order), those only failures have (stable) after
-    ok_first = [k for i in range(len(pts)) if results[i][0].get("error") is None for k in results[i][0]]
+    ok_first = [k for i in idx if results[i][0].get("error") is None for k in results[i][0]]
     ordered = _distinct([k for k in ok_first if k not in TAIL_COLUMNS] + metric_keys)
     recs = []
-    for i, (arch, delay, loss, case, seed) in enumerate(pts):
+    for i in idx:
+        arch, delay, loss, case, seed = pts[i]
         rec, _ = results[i]
         row: dict[str, Any] = {"arch": arch, "delay_ms": delay, "loss": loss}
         for key, raw in case:                 # the --vary dimensions, each a column named by its key
@@ -600,15 +720,18 @@ def run_sweep(base: BilateralScenario, archs: Sequence[str] = DEFAULT_ARCHS,
               delays_ms: Sequence[float] = DEFAULT_DELAYS_MS, losses: Sequence[float] = DEFAULT_LOSSES,
               workers: int | None = None, out_dir: str | os.PathLike | None = None,
               progress: bool = True, *, plots: bool = True,
-              vary: Sequence[tuple[str, Sequence[str]]] = ()) -> list[dict]:
+              vary: Sequence[tuple[str, Sequence[str]]] = (),
+              _done: dict[int, tuple[dict, dict]] | None = None) -> list[dict]:
     """Run the grid and return one JSON-ready record per distinct point, in grid order (arch, then delay,
     then loss, then the ``vary`` cases: :func:`parse_vary`).  With ``out_dir`` the run folder is written too
     (see :func:`write_outputs`; ``plots=False`` leaves out the PNGs, which take about as long as a few short
-    runs).
+    runs), and every run is appended to its ``runs.jsonl`` as it finishes.
 
     ``workers`` defaults to the number of CPUs; 1 runs in this process.  Raises :class:`ConfigError` if a
     grid point is not a valid scenario (checked for all points before anything runs); a run that fails
-    while running is recorded, never raised.
+    while running is recorded, never raised.  Ctrl-C (KeyboardInterrupt) stops the workers, writes the
+    finished runs into the folder (``sweep.json`` says ``interrupted``) and raises :class:`SweepInterrupted`;
+    :func:`resume_sweep` goes on from there.
     """
     if workers is None:
         workers = default_workers()
@@ -618,51 +741,96 @@ def run_sweep(base: BilateralScenario, archs: Sequence[str] = DEFAULT_ARCHS,
     vary = [(str(k), tuple(str(v) for v in vals)) for k, vals in vary]
     pts = check_grid(base, archs, delays_ms, losses, vary)
     out = None
+    journal = None
+    results: dict[int, tuple[dict, dict]] = dict(_done or {})
     if out_dir is not None:
         from experiments.framework import _prepare_out_dir
 
         out = _prepare_out_dir(out_dir, "sweep")
-    tasks = [(i, a, d, x, c, s) for i, (a, d, x, c, s) in enumerate(pts)]
+        if _done is None:               # a fresh sweep: its own plan, an empty journal
+            write_plan(out, base, archs, delays_ms, losses, vary, pts)
+            (out / JOURNAL_FILE).unlink(missing_ok=True)
+        journal = Journal(out / JOURNAL_FILE)
+    tasks = [(i, a, d, x, c, s) for i, (a, d, x, c, s) in enumerate(pts) if i not in results]
     info: dict[str, Any] = {}
     started = _dt.datetime.now().astimezone()
     bar = Progress(len(tasks), enabled=progress)
     t0 = time.perf_counter()
-    ex = _pool(base, workers, len(tasks), info)
+    ex = None
     try:
-        results = _execute(base, tasks, ex, bar)
-        elapsed = time.perf_counter() - t0
-        recs, units, metric_keys = _records(base, pts, results)
+        ex = _pool(base, workers, len(tasks), info)
+        _execute(base, tasks, ex, bar, results, journal)
+    except KeyboardInterrupt:
+        _kill(ex)
+        bar.close()
         if out is not None:
-            meta = {
-                "grid": {"archs": _distinct(p[0] for p in pts), "delays_ms": _distinct(p[1] for p in pts),
-                         "losses": _distinct(p[2] for p in pts),
-                         **({"vary": [{"key": k, "values": [value_of(v) for v in vals]} for k, vals in vary]}
-                            if vary else {})},
-                "n_runs": len(recs),
-                "n_failed": sum(1 for r in recs if r.get("error")),
-                "workers": min(workers, len(tasks)),
-                "start_method": info.get("start_method"),
-                "base_seed": base.seed,
-                "seed_rule": "seed = int.from_bytes(blake2b(f'{base_seed}|{arch}|{float(delay_ms)!r}|"
-                             "{float(loss)!r}' + ''.join(f'|{key}={value text}' for each --vary key), "
-                             "digest_size=8), 'big') % 2**31",
-                "per_point_keys": ["arch", "seed", "to_slave.delay_ms", "to_slave.loss_prob",
-                                   "to_master.delay_ms", "to_master.loss_prob"] + [k for k, _ in vary],
-                "metrics": metric_keys,
-                "units": units,
-                "started_at": started.isoformat(timespec="milliseconds"),
-                "elapsed_s": round(elapsed, 3),
-                "commit": git_commit(),
-                "versions": versions(),
-            }
-            write_outputs(out, base, recs, meta, plots=plots, executor=ex)
+            recs, units, metric_keys = _records(base, pts, results)
+            meta = _meta(pts, vary, recs, workers, len(tasks), info, base, metric_keys, units, started,
+                         time.perf_counter() - t0, len(_done or {}))
+            meta["interrupted"] = {"runs_done": len(results), "runs_planned": len(pts)}
+            write_outputs(out, base, recs, meta, plots=False)
+        raise SweepInterrupted(len(results), len(pts), out) from None
     except BaseException:
         _kill(ex)
         bar.close()
         raise
+    finally:
+        if journal is not None:
+            journal.close()
+    try:
+        elapsed = time.perf_counter() - t0
+        recs, units, metric_keys = _records(base, pts, results)
+        if out is not None:
+            meta = _meta(pts, vary, recs, workers, len(tasks), info, base, metric_keys, units, started, elapsed,
+                         len(_done or {}))
+            write_outputs(out, base, recs, meta, plots=plots, executor=ex)
+    except BaseException:
+        _kill(ex)
+        raise
     if ex is not None:
         ex.shutdown(wait=True)
     return recs
+
+
+def _meta(pts: list[tuple], vary: Sequence[tuple[str, Sequence[str]]], recs: list[dict], workers: int,
+          n_tasks: int, info: dict, base: BilateralScenario, metric_keys: list[str], units: dict,
+          started: _dt.datetime, elapsed: float, n_resumed: int) -> dict:
+    return {
+        "grid": {"archs": _distinct(p[0] for p in pts), "delays_ms": _distinct(p[1] for p in pts),
+                 "losses": _distinct(p[2] for p in pts),
+                 **({"vary": [{"key": k, "values": [value_of(v) for v in vals]} for k, vals in vary]}
+                    if vary else {})},
+        "n_runs": len(recs),
+        "n_failed": sum(1 for r in recs if r.get("error")),
+        "workers": max(1, min(workers, n_tasks)),
+        "start_method": info.get("start_method"),
+        "base_seed": base.seed,
+        "seed_rule": "seed = int.from_bytes(blake2b(f'{base_seed}|{arch}|{float(delay_ms)!r}|"
+                     "{float(loss)!r}' + ''.join(f'|{key}={value text}' for each --vary key), "
+                     "digest_size=8), 'big') % 2**31",
+        "per_point_keys": ["arch", "seed", "to_slave.delay_ms", "to_slave.loss_prob",
+                           "to_master.delay_ms", "to_master.loss_prob"] + [k for k, _ in vary],
+        "metrics": metric_keys,
+        "units": units,
+        "started_at": started.isoformat(timespec="milliseconds"),
+        "elapsed_s": round(elapsed, 3),
+        **({"resumed": {"runs_kept": n_resumed, "runs_run": len(recs) - n_resumed}} if n_resumed else {}),
+        "commit": git_commit(),
+        "versions": versions(),
+    }
+
+
+def resume_sweep(out_dir: str | os.PathLike, workers: int | None = None, progress: bool = True, *,
+                 plots: bool = True) -> tuple[list[dict], list[str]]:
+    """Go on with the sweep in ``out_dir`` (interrupted, killed, or complete: then nothing runs again): its
+    plan's grid, its base scenario, the runs of its ``runs.jsonl`` kept and the others run.  The records
+    equal an uninterrupted sweep's (seeds are per point), apart from ``wall_time_s``.  Returns the records
+    and the warnings of :func:`read_resume`."""
+    base, plan, done, warnings = read_resume(Path(out_dir))
+    vary = [(str(k), tuple(str(v) for v in vals)) for k, vals in plan.get("vary", [])]
+    recs = run_sweep(base, plan["archs"], plan["delays_ms"], plan["losses"], workers=workers, out_dir=out_dir,
+                     progress=progress, plots=plots, vary=vary, _done=done)
+    return recs, warnings
 
 
 # ----------------------------------------------------------------------------------------------------
@@ -696,6 +864,14 @@ def results_csv(recs: list[dict]) -> str:
     return buf.getvalue()
 
 
+def _write_scenario(out: Path, base: BilateralScenario) -> None:
+    _write_text(out / "scenario.toml", dump_toml(
+        to_dict(base),
+        header="base scenario of a delay sweep (teleop sweep); per grid point the sweep sets arch, seed\n"
+               "and, on both to_slave and to_master, delay_ms and loss_prob (see sweep.json)\n"
+               "re-run with: teleop sweep --scenario scenario.toml"))
+
+
 def write_outputs(out: Path, base: BilateralScenario, recs: list[dict], meta: dict, plots: bool = True,
                   executor: _cf.Executor | None = None) -> None:
     """Write results.json/csv, scenario.toml, sweep.json, report.md and the plots into ``out`` (the plots
@@ -703,11 +879,7 @@ def write_outputs(out: Path, base: BilateralScenario, recs: list[dict], meta: di
     out = Path(out)
     _write_text(out / "results.json", json.dumps(recs, indent=1, allow_nan=False, ensure_ascii=False) + "\n")
     _write_text(out / "results.csv", results_csv(recs))
-    _write_text(out / "scenario.toml", dump_toml(
-        to_dict(base),
-        header="base scenario of a delay sweep (teleop sweep); per grid point the sweep sets arch, seed\n"
-               "and, on both to_slave and to_master, delay_ms and loss_prob (see sweep.json)\n"
-               "re-run with: teleop sweep --scenario scenario.toml"))
+    _write_scenario(out, base)
     meta = dict(meta)
     meta["plots"] = _plots(out, recs, meta, executor) if plots else []
     _write_text(out / "sweep.json", json.dumps(to_jsonable(meta), indent=2, allow_nan=False,
@@ -792,7 +964,9 @@ def boundaries(recs: list[dict]) -> dict[tuple, dict]:
     return out
 
 
-def _boundary_text(b: dict) -> str:
+def _boundary_text(b: dict | None) -> str:
+    if b is None:
+        return "not run (interrupted)"
     if b["first"] is None:
         return "stable throughout"
     s = f"{_num(b['first'])} ms"
@@ -851,6 +1025,15 @@ def report_md(base: BilateralScenario, recs: list[dict], meta: dict) -> str:
     L.append("")
     L.append(f"Took {meta['elapsed_s']:.1f} s on {meta['workers']} worker{'s' if meta['workers'] != 1 else ''} "
              f"({meta.get('start_method')}); {meta.get('n_failed', 0)} run(s) failed.")
+    if meta.get("resumed"):
+        r = meta["resumed"]
+        L.append(f"Resumed (`teleop sweep --resume`): {r['runs_kept']} runs kept from the interrupted sweep's "
+                 f"`runs.jsonl`, {r['runs_run']} run now; the time above is this invocation's.")
+    if meta.get("interrupted"):
+        it = meta["interrupted"]
+        L.append("")
+        L.append(f"**Interrupted: {it['runs_done']} of {it['runs_planned']} runs finished** (the tables below "
+                 f"hold only those; no plots). Go on with `teleop sweep --resume <this folder>`.")
     L.append("")
     bd = boundaries(recs)
     L.append("## Stability boundary")
@@ -864,7 +1047,7 @@ def report_md(base: BilateralScenario, recs: list[dict], meta: dict) -> str:
     for a in grid["archs"]:
         for c in cases:
             L.append(f"| {a} ({ARCH_NAMES.get(a, a)}) | " + (f"{_case_text(c)} | " if vk else "")
-                     + " | ".join(_boundary_text(bd[(a, x, c)]) for x in grid["losses"]) + " |")
+                     + " | ".join(_boundary_text(bd.get((a, x, c))) for x in grid["losses"]) + " |")
     L.append("")
     by_point = {(r["arch"], r["delay_ms"], r["loss"], case_of(r, vk)): r for r in recs}
     heads = []
@@ -876,12 +1059,15 @@ def report_md(base: BilateralScenario, recs: list[dict], meta: dict) -> str:
         L.append("")
         for x, c in [(x, c) for x in grid["losses"] for c in cases]:
             L.append(f"### {a}, loss {_num(x)}{', ' + _case_text(c) if c else ''}: stability boundary "
-                     f"{_boundary_text(bd[(a, x, c)])}")
+                     f"{_boundary_text(bd.get((a, x, c)))}")
             L.append("")
             L.append("| delay [ms] | " + " | ".join(heads) + " |")
             L.append("|---:|" + "---:|" * len(heads))
             for d in grid["delays_ms"]:
-                r = by_point[(a, d, x, c)]
+                r = by_point.get((a, d, x, c))
+                if r is None:              # an interrupted sweep's point not run yet
+                    L.append(f"| {_num(d)} | " + " | ".join("not run" for _ in key) + " |")
+                    continue
                 cells = [_cell(r.get(k), _shown_unit(units.get(k))[1]) for k in key]
                 L.append(f"| {_num(d)} | " + " | ".join(cells) + " |")
             L.append("")
@@ -985,12 +1171,14 @@ def summary_table(recs: list[dict]) -> str:
     for a in archs:
         for c in cases:
             cells = []
+            got = [bd[(a, x, c)] for x in losses if (a, x, c) in bd]
             for x in losses:
-                b = bd[(a, x, c)]
-                cells.append("-" if b["first"] is None else f"{_num(b['first'])} ms" + ("*" if b["recovered"] else ""))
-            n = sum(bd[(a, x, c)]["n"] for x in losses)
-            ns = sum(bd[(a, x, c)]["n_stable"] for x in losses)
-            nf = sum(len(bd[(a, x, c)]["failed"]) for x in losses)
+                b = bd.get((a, x, c))
+                cells.append("not run" if b is None else "-" if b["first"] is None
+                             else f"{_num(b['first'])} ms" + ("*" if b["recovered"] else ""))
+            n = sum(b["n"] for b in got)
+            ns = sum(b["n_stable"] for b in got)
+            nf = sum(len(b["failed"]) for b in got)
             rows.append([a] + ([_case_text(c)] if vk else []) + cells + [f"{ns}/{n}", str(nf)])
     w = [max(len(r[i]) for r in rows) for i in range(len(rows[0]))]
     lines = ["stability boundary = smallest one-way delay that is not stable (- stable throughout, "

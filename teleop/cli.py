@@ -326,6 +326,8 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
         print()
         print(key_reference(BilateralScenario), end="")
         return 0
+    if args.resume is not None:
+        return _resume_sweep(args)
     archs = [a.strip() for a in str(args.arch).split(",")]
     for a in archs:
         if a not in ARCHS:
@@ -356,16 +358,60 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
     vary = sweep.parse_vary(args.vary)
     sweep.check_grid(base, archs, delays, losses, vary)  # a bad grid fails before the run folder is made
     out = _prepare_out_dir(args.out, "sweep")
-    recs = sweep.run_sweep(base, archs, delays, losses, workers=args.workers, out_dir=out,
-                           progress=not args.no_progress, vary=vary)
+    try:
+        recs = sweep.run_sweep(base, archs, delays, losses, workers=args.workers, out_dir=out,
+                               progress=not args.no_progress, vary=vary)
+    except sweep.SweepInterrupted as e:
+        return _sweep_interrupted(e)
+    return _sweep_done(recs, out, base.duration_s)
+
+
+def _sweep_interrupted(e) -> int:
+    where = _display_path(str(e.out))
+    print(f"sweep: interrupted after {e.done} of {e.total} runs; the finished runs are in {where} "
+          f"(results.json, report.md); go on with: teleop sweep --resume {where}", file=sys.stderr)
+    return 130
+
+
+def _sweep_done(recs: list, out, duration_s: float) -> int:
+    from experiments import sweep
+
     meta = json.loads((out / "sweep.json").read_text(encoding="utf-8"))
     n_failed = meta.get("n_failed", 0)
-    print(f"sweep: {len(recs)} runs of {base.duration_s:g} s in {meta['elapsed_s']:.1f} s on "
-          f"{meta['workers']} worker{'s' if meta['workers'] != 1 else ''}"
+    kept = meta.get("resumed", {}).get("runs_kept", 0)
+    print(f"sweep: {len(recs)} runs of {duration_s:g} s"
+          + (f" ({kept} kept from before, {len(recs) - kept} run now)" if kept else "")
+          + f" in {meta['elapsed_s']:.1f} s on {meta['workers']} worker{'s' if meta['workers'] != 1 else ''}"
           + (f"; {n_failed} run(s) FAILED (see report.md)" if n_failed else ""))
     print(sweep.summary_table(recs))
     print(f"run folder: {_display_path(str(out))}")
     return 0
+
+
+def _resume_sweep(args: argparse.Namespace) -> int:
+    """--resume DIR: the grid and scenario come from DIR; only --workers and --no-progress may be given."""
+    from pathlib import Path
+
+    from experiments import sweep
+
+    given = [flag for flag, v, default in (
+        ("--arch", args.arch, SWEEP_DEFAULTS["arch"]), ("--delay-ms", args.delay_ms, SWEEP_DEFAULTS["delay_ms"]),
+        ("--loss", args.loss, SWEEP_DEFAULTS["loss"]), ("--scenario", args.scenario, None),
+        ("--set", args.overrides, []), ("--vary", args.vary, []), ("--duration-s", args.duration_s, None),
+        ("--out", args.out, None)) if v != default]
+    if given:
+        raise ConfigError(f"--resume DIR takes the grid and the scenario from DIR ({sweep.PLAN_FILE}, "
+                          f"scenario.toml); drop {', '.join(given)}")
+    if args.workers is not None and args.workers < 1:
+        raise ConfigError(f"--workers: must be >= 1, got {args.workers}")
+    out = Path(args.resume)
+    try:
+        recs, warnings = sweep.resume_sweep(out, workers=args.workers, progress=not args.no_progress)
+    except sweep.SweepInterrupted as e:
+        return _sweep_interrupted(e)
+    for w in warnings:
+        print(f"warning: {w}", file=sys.stderr)
+    return _sweep_done(recs, out, recs[0]["duration_s"] if recs else float("nan"))
 
 
 _SWEEP_EPILOG = """\
@@ -381,13 +427,20 @@ seed, every metric, error, wall_time_s; non-finite values as null / empty), repo
 architecture and the stability boundary), one PNG per metric, scenario.toml (the base scenario) and
 sweep.json (grid, workers, timing, commit, versions).
 
-exit status: 0 the sweep ran (whatever the runs gave), 2 usage or configuration error
+Each run is appended to DIR/runs.jsonl as it finishes. Ctrl-C stops the workers and writes the runs
+finished so far (results.json, report.md marked interrupted; exit 130); 'teleop sweep --resume DIR'
+goes on with the same grid, scenario and seeds (from DIR/sweep-plan.json and scenario.toml), keeps the
+finished runs and gives the same results.json as an uninterrupted sweep (apart from wall_time_s). It
+also goes on after a killed or crashed sweep.
+
+exit status: 0 the sweep ran (whatever the runs gave), 2 usage or configuration error, 130 interrupted
 
 examples:
   teleop sweep --out runs/sweep1
   teleop sweep --arch b --delay-ms 0,20,100 --loss 0 --set duration_s=2 --workers 2
   teleop sweep --arch a,c --delay-ms 0,100 --loss 0 --vary master.hand.stiffness=0.05,0.5,2
   teleop sweep --arch b --delay-ms 20 --loss 0 --vary miss.fraction=0,0.1,0.3 --vary miss.run_ms=0.1,5
+  teleop sweep --resume runs/sweep1
   teleop sweep --keys"""
 
 
@@ -439,6 +492,10 @@ def _add_sweep(sub: argparse._SubParsersAction) -> None:
                         "Default: runs/sweep-YYYYmmdd-HHMMSS in the current directory")
     p.add_argument("--no-progress", action="store_true",
                    help="no progress bar on stderr (by default: a bar on a terminal, else a line every ~10 %%)")
+    p.add_argument("--resume", metavar="DIR", default=None,
+                   help="go on with the sweep in DIR (interrupted by Ctrl-C, killed or crashed): its grid, "
+                        "scenario and seeds, the runs in DIR/runs.jsonl kept. Only --workers and "
+                        "--no-progress may be given with it")
     p.add_argument("--keys", action="store_true",
                    help="print the key reference of the sweep's scenario (BilateralScenario) and exit")
     p.set_defaults(func=_cmd_sweep)

@@ -386,3 +386,119 @@ def test_approach_speed_moves_the_first_contact_as_kinematics_say(speed):
     assert (rec["f_s"] > 0).any()
     count = 2 * math.pi / 2000
     assert 1.0 + (1.0 - 2 * count) / speed <= touch <= 1.0 + 1.0 / speed + 0.5 * (1.0 / speed) + 0.1, touch
+
+
+# ---- results kept as runs finish, Ctrl-C, --resume
+
+
+def _interrupt_after(monkeypatch, n_runs: int) -> None:
+    """Ctrl-C during the run after ``n_runs`` finished ones (in-process sweep: workers=1)."""
+    real = sweep._run_point
+    calls = {"n": 0}
+
+    def run(task):
+        if calls["n"] == n_runs:
+            raise KeyboardInterrupt
+        calls["n"] += 1
+        return real(task)
+
+    monkeypatch.setattr(sweep, "_run_point", run)
+
+
+def test_ctrl_c_keeps_the_finished_runs_and_resume_equals_an_uninterrupted_sweep(cli_run, monkeypatch, tmp_path):
+    _, _, full_dir = cli_run                       # the oracle: the same grid, never interrupted
+    full = strip(_strict_json(full_dir / "results.json"))
+    out = tmp_path / "cut"
+    _interrupt_after(monkeypatch, 3)
+    with pytest.raises(sweep.SweepInterrupted) as exc:
+        sweep.run_sweep(short_base(), ARCHS, DELAYS, LOSSES, workers=1, out_dir=out, progress=False, plots=False)
+    assert (exc.value.done, exc.value.total) == (3, len(full))
+    kept = _strict_json(out / "results.json")
+    assert strip(kept) == full[:3]                 # written at Ctrl-C, in grid order
+    assert len((out / sweep.JOURNAL_FILE).read_text().splitlines()) == 3
+    meta = _strict_json(out / "sweep.json")
+    assert meta["interrupted"] == {"runs_done": 3, "runs_planned": len(full)}
+    assert "Interrupted: 3 of 8 runs" in (out / "report.md").read_text()
+    monkeypatch.undo()
+    calls = []
+    real = sweep._run_point
+    monkeypatch.setattr(sweep, "_run_point", lambda t: calls.append(t[0]) or real(t))
+    recs, warnings = sweep.resume_sweep(out, workers=1, progress=False, plots=False)
+    assert warnings == [] and sorted(calls) == list(range(3, len(full)))   # only the missing ones ran
+    assert strip(recs) == full and strip(_strict_json(out / "results.json")) == full
+    meta = _strict_json(out / "sweep.json")
+    assert "interrupted" not in meta and meta["resumed"] == {"runs_kept": 3, "runs_run": len(full) - 3}
+    calls.clear()                                  # a complete sweep resumed runs nothing again
+    assert strip(sweep.resume_sweep(out, workers=1, progress=False, plots=False)[0]) == full and calls == []
+
+
+def test_a_torn_last_line_is_run_again_and_a_bad_journal_or_plan_is_refused(monkeypatch, tmp_path):
+    base = apply_overrides(short_base(), ["duration_s=0.3"])
+    out = tmp_path / "s"
+    _interrupt_after(monkeypatch, 2)
+    with pytest.raises(sweep.SweepInterrupted):
+        sweep.run_sweep(base, ["b"], [0.0, 5.0], [0.0, 0.2], workers=1, out_dir=out, progress=False, plots=False)
+    monkeypatch.undo()
+    journal = out / sweep.JOURNAL_FILE
+    good = journal.read_text()
+    journal.write_text(good + good.splitlines()[0][:40])          # killed while writing a third line
+    recs, warnings = sweep.resume_sweep(out, workers=1, progress=False, plots=False)
+    assert len(recs) == 4 and len(warnings) == 1 and "line 3 is incomplete" in warnings[0]
+    lines = good.splitlines()
+    journal.write_text(lines[0][:40] + "\n" + lines[1] + "\n")     # a torn line that is not the last
+    with pytest.raises(sweep.ConfigError, match=r"runs.jsonl: line 1"):
+        sweep.read_resume(out)
+    row = json.loads(lines[0])
+    row["point"][4] += 1                                            # a run that is not the plan's point
+    journal.write_text(json.dumps(row) + "\n")
+    with pytest.raises(sweep.ConfigError, match=r"line 1: run 0 is not the plan's point 0"):
+        sweep.read_resume(out)
+    (out / sweep.PLAN_FILE).unlink()
+    with pytest.raises(sweep.ConfigError, match=r"no sweep-plan.json"):
+        sweep.read_resume(out)
+
+
+@pytest.mark.parametrize("extra, needle", [(["--arch", "b"], "drop --arch"),
+                                           (["--set", "duration_s=1"], "drop --set"),
+                                           (["--out", "elsewhere"], "drop --out")])
+def test_resume_refuses_grid_flags_with_one_line(extra, needle, tmp_path, capsys):
+    assert cli.main(["sweep", "--resume", str(tmp_path), *extra]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and needle in err[0]
+    assert cli.main(["sweep", "--resume", str(tmp_path / "nothing")]) == 2
+    assert "not a directory" in capsys.readouterr().err
+
+
+def test_a_real_ctrl_c_on_the_command_line_keeps_runs_and_resume_finishes(tmp_path):
+    """The user's path: ``teleop sweep`` with 2 workers, SIGINT from the terminal mid-sweep -> exit 130, one
+    line naming the resume command, the finished runs on disk; ``--resume`` then gives the same results.json
+    as the same sweep run in one go."""
+    import signal
+    import subprocess
+    import sys
+    import time
+    grid = ["--arch", "b,c", "--delay-ms", "0,5,20", "--loss", "0,0.2", "--workers", "2", "--no-progress"]
+    sets = [a for s in SHORT for a in ("--set", s)]
+    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    out = tmp_path / "cut"
+    p = subprocess.Popen([sys.executable, "-m", "teleop.cli", "sweep", *grid, *sets, "--out", str(out)],
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
+    journal = out / sweep.JOURNAL_FILE
+    t_end = time.monotonic() + 120
+    while time.monotonic() < t_end and p.poll() is None:
+        if journal.exists() and len(journal.read_text().splitlines()) >= 2:
+            break
+        time.sleep(0.02)
+    p.send_signal(signal.SIGINT)
+    _, err = p.communicate(timeout=60)
+    n_kept = len(journal.read_text().splitlines())
+    assert p.returncode == 130, err
+    assert f"interrupted after {n_kept} of 12 runs" in err and "teleop sweep --resume" in err, err
+    assert 2 <= n_kept < 12 and len(_strict_json(out / "results.json")) == n_kept
+    r = subprocess.run([sys.executable, "-m", "teleop.cli", "sweep", "--resume", str(out), "--workers", "2",
+                        "--no-progress"], capture_output=True, text=True, env=env, timeout=300)
+    assert r.returncode == 0, r.stderr
+    assert f"({n_kept} kept from before, {12 - n_kept} run now)" in r.stdout
+    whole = sweep.run_sweep(apply_overrides(BilateralScenario(), SHORT), ["b", "c"], [0.0, 5.0, 20.0], [0.0, 0.2],
+                            workers=1, progress=False, plots=False)
+    assert strip(_strict_json(out / "results.json")) == strip(whole)
