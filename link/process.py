@@ -162,6 +162,17 @@ def main(role: str, build_side: Callable, scenario_cls: type, argv=None) -> int:
         return 2
 
 
+def _warm_process_paths(side) -> None:
+    """Call once, before the start, what this loop calls beside the node's step (whose kernels the node warms):
+    the recorder's true force (its kernels loaded at the first call took 5.4 ms on the slave's first tick, which
+    with the late start above put the slave in its overload safe state in every demo) and a restarted master's
+    placement (2 ms: the hand's intent evaluated, the encoder read), so that no kernel is loaded inside the loop."""
+    side.true_force(0.0)
+    if hasattr(side, "place_at"):    # on a copy: the side itself must start as built
+        import copy
+        copy.deepcopy(side).place_at(1)
+
+
 def _run(role, build_side, scenario_cls, args) -> int:
     from common.runtime.clock import CpuPlan, RealtimeClock, cpu_plan, gc_freeze_after_setup, realtime_setup
     from common.runtime.recorder import TelemetryProcess, rrd_segments
@@ -201,6 +212,7 @@ def _run(role, build_side, scenario_cls, args) -> int:
     for w in warnings:
         print(f"teleop-{role}: warning: {w}", file=sys.stderr)
     side = build_side(sc)
+    _warm_process_paths(side)
     dt = sc.dt_s
     rec_id = args.recording_id or f"teleop-{args.session}"
     # the telemetry child (tick log always, Rerun unless off) must start before the real-time setup (it would
@@ -287,6 +299,9 @@ def _run(role, build_side, scenario_cls, args) -> int:
             return 3
         print(f"teleop-{role}: peer epoch {hs.peer_epoch} heard, round trip "
               f"{(hs.rtt or 0) * 1e3:.2f} ms; tick 0 in {start_at - time.monotonic():+.3f} s", flush=True)
+    # setup is done: freeze what exists now, before waiting for tick 0 (the collection takes 55-60 ms with the
+    # compiled core loaded; done after the wait it made every side start 46-63 ms late, 460-630 ticks)
+    gc_freeze_after_setup()
     phase = 0.0 if role == "master" else 0.5 * dt
     clock = RealtimeClock(dt, phase_s=phase)
     period_ns = int(round(dt * 1e9))
@@ -297,7 +312,6 @@ def _run(role, build_side, scenario_cls, args) -> int:
         hs.step()
         time.sleep(min(0.005, max(0.0, start_at - time.monotonic())))
     start_ns = -(-int(start_at * 1e9) // period_ns) * period_ns
-    gc_freeze_after_setup()
     n_ticks = int(round(duration / dt))
     # every tick gets one record, a held one too (an overrun's missed deadlines, integrated with the held input:
     # timing/held = 1, timing/lateness_us = how long after its deadline it was integrated)
