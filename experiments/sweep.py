@@ -1097,7 +1097,7 @@ def report_md(base: BilateralScenario, recs: list[dict], meta: dict) -> str:
     return "\n".join(L)
 
 
-def _why_not_stable(r: dict, units: dict) -> str:
+def why_not_stable(r: dict, units: dict) -> str:
     """One line saying why a run is not stable, from the whole-run verdict's metrics
     (:mod:`experiments.verdict`); empty for a run without them."""
     from experiments.verdict import SIGNALS
@@ -1154,7 +1154,7 @@ def _verdict_lines(recs: list[dict], units: dict) -> list[str]:
     for r in bad:
         c = case_of(r, vk)
         L.append(f"- {r['arch']}, {_num(r['delay_ms'])} ms, loss {_num(r['loss'])}"
-                 f"{', ' + _case_text(c) if c else ''}: {_why_not_stable(r, units) or 'not stable'}")
+                 f"{', ' + _case_text(c) if c else ''}: {why_not_stable(r, units) or 'not stable'}")
     L.append("")
     return L
 

@@ -518,6 +518,7 @@ COMMANDS: list[Callable[[argparse._SubParsersAction], None]] = [_add_experiment,
 #: One module per line.
 COMMAND_MODULES: list[str] = [
     "teleop.estop",
+    "teleop.metrics",
     "teleop.linkctl",
     "teleop.pki",
     "experiments.faults",

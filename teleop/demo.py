@@ -35,6 +35,8 @@ import numpy as np
 
 from common.params import ConfigError
 from teleop.keys import KeyControl
+from teleop.metrics import FORCE_LIMIT_FACTOR, WORKSPACE_MARGIN  # noqa: F401  (one rule for the demo and teleop metrics)
+from teleop.metrics import safety_faults as _safety_faults
 
 
 def default_scenario_path() -> Path:
@@ -148,26 +150,9 @@ def _wait(procs: dict, timeout_s: float, pause=time.sleep, interrupted: list | N
 
 
 def merged_records(out: Path, dt_s: float = 1e-4, n_ticks: int | None = None) -> dict | None:
-    """Both sides' records aligned on their shared tick numbers, in the lockstep runner's layout.
-
-    ``t`` is the absolute scenario time ``tick * dt_s`` (both processes count ticks from the shared start
-    instant), so the scenario's windows apply unchanged; ticks from ``n_ticks`` on (the shutdown's safe-state
-    tail) are left out."""
-    try:
-        m = dict(np.load(out / "master" / "records.npz"))
-        s = dict(np.load(out / "slave" / "records.npz"))
-    except (OSError, ValueError):
-        return None
-    ticks = np.intersect1d(m["tick"], s["tick"])
-    if n_ticks is not None:
-        ticks = ticks[ticks < n_ticks]
-    if ticks.size == 0:
-        return None
-    im = np.searchsorted(m["tick"], ticks)
-    is_ = np.searchsorted(s["tick"], ticks)
-    return {"t": ticks * dt_s, "x_m": m["position/true"][im], "x_s": s["position/true"][is_],
-            "f_m": m["force/true"][im], "f_s": s["force/true"][is_], "u_m": m["control/u"][im],
-            "u_s": s["control/u"][is_], "mode": s["control/mode"][is_]}
+    """A demo folder's two sides' records aligned by tick (:func:`teleop.metrics.merged_records`)."""
+    from teleop.metrics import merged_records as merged
+    return merged(Path(out) / "master", Path(out) / "slave", dt_s, n_ticks)
 
 
 def _report(out: Path, procs: dict, rc: dict, quiet: bool, interrupted: bool = False) -> int:
@@ -263,33 +248,3 @@ def _report(out: Path, procs: dict, rc: dict, quiet: bool, interrupted: bool = F
     ok = all(v == 0 for v in rc.values()) and all(sums.values())
     return 0 if ok else 1
 
-
-#: a peak slave force above this multiple of its limit is a safety violation (issue 9's goal: <= 1.1x)
-FORCE_LIMIT_FACTOR = 1.1
-#: how far outside its workspace the slave may overshoot (fraction of the workspace's span) before it is one
-WORKSPACE_MARGIN = 0.1
-
-
-def _safety_faults(sc, rec: dict, metrics: dict) -> list[str]:
-    """FAULT lines for what must never happen, from the true signals: the slave's force above
-    FORCE_LIMIT_FACTOR x its limit, the slave outside its workspace by more than WORKSPACE_MARGIN of the span
-    (a runaway meets both), a non-finite position. Before this, a slave that ran away
-    to -18,665 rad at 262x its force limit exited 0 with no FAULT line (the overload campaign's unguarded runs)."""
-    out = []
-    lim = metrics.get("force_limit")
-    peak = metrics.get("peak_slave_force")
-    if lim and peak is not None and peak > FORCE_LIMIT_FACTOR * lim:
-        out.append(f"safety: the slave's contact force peaked at {peak * 1e3:.1f} mN·m, {peak / lim:.2f}x its "
-                   f"{lim * 1e3:.1f} mN·m limit (allowed: {FORCE_LIMIT_FACTOR}x)")
-    import numpy as np
-
-    lo, hi, _ = sc.slave.reference_limits()
-    x = rec["x_s"]
-    if len(x) and math.isfinite(lo) and math.isfinite(hi):
-        span = hi - lo
-        x_min, x_max = float(np.min(x)), float(np.max(x))
-        if x_min < lo - WORKSPACE_MARGIN * span or x_max > hi + WORKSPACE_MARGIN * span:
-            out.append(f"safety: the slave left its workspace [{lo:g}, {hi:g}]: from {x_min:.3f} to {x_max:.3f}")
-    if len(x) and not np.all(np.isfinite(x)):
-        out.append("safety: the slave's position became non-finite")
-    return out
