@@ -719,12 +719,13 @@ def _records(base: BilateralScenario, pts: list[tuple], results: dict[int, tuple
 def run_sweep(base: BilateralScenario, archs: Sequence[str] = DEFAULT_ARCHS,
               delays_ms: Sequence[float] = DEFAULT_DELAYS_MS, losses: Sequence[float] = DEFAULT_LOSSES,
               workers: int | None = None, out_dir: str | os.PathLike | None = None,
-              progress: bool = True, *, plots: bool = True,
+              progress: bool = True, *, plots: bool | str = True,
               vary: Sequence[tuple[str, Sequence[str]]] = (),
               _done: dict[int, tuple[dict, dict]] | None = None) -> list[dict]:
     """Run the grid and return one JSON-ready record per distinct point, in grid order (arch, then delay,
     then loss, then the ``vary`` cases: :func:`parse_vary`).  With ``out_dir`` the run folder is written too
-    (see :func:`write_outputs`; ``plots=False`` leaves out the PNGs, which take about as long as a few short
+    (see :func:`write_outputs`; ``plots``: which PNGs, :data:`PLOT_SETS`; ``False`` leaves them out, they take
+    about as long as a few short
     runs), and every run is appended to its ``runs.jsonl`` as it finishes.
 
     ``workers`` defaults to the number of CPUs; 1 runs in this process.  Raises :class:`ConfigError` if a
@@ -739,6 +740,7 @@ def run_sweep(base: BilateralScenario, archs: Sequence[str] = DEFAULT_ARCHS,
         raise ConfigError(f"workers: must be an integer >= 1, got {workers!r}")
     workers = int(workers)
     vary = [(str(k), tuple(str(v) for v in vals)) for k, vals in vary]
+    _plot_set(plots)
     pts = check_grid(base, archs, delays_ms, losses, vary)
     out = None
     journal = None
@@ -821,7 +823,7 @@ def _meta(pts: list[tuple], vary: Sequence[tuple[str, Sequence[str]]], recs: lis
 
 
 def resume_sweep(out_dir: str | os.PathLike, workers: int | None = None, progress: bool = True, *,
-                 plots: bool = True) -> tuple[list[dict], list[str]]:
+                 plots: bool | str = True) -> tuple[list[dict], list[str]]:
     """Go on with the sweep in ``out_dir`` (interrupted, killed, or complete: then nothing runs again): its
     plan's grid, its base scenario, the runs of its ``runs.jsonl`` kept and the others run.  The records
     equal an uninterrupted sweep's (seeds are per point), apart from ``wall_time_s``.  Returns the records
@@ -872,7 +874,22 @@ def _write_scenario(out: Path, base: BilateralScenario) -> None:
                "re-run with: teleop sweep --scenario scenario.toml"))
 
 
-def write_outputs(out: Path, base: BilateralScenario, recs: list[dict], meta: dict, plots: bool = True,
+#: which PNGs a sweep draws: ``key`` (the default: the overview and each of :data:`KEY_METRICS` that varies),
+#: ``all`` (the overview and every metric that varies: the verdict's diagnostics too), ``none``
+PLOT_SETS = ("key", "all", "none")
+
+
+def _plot_set(plots: bool | str) -> str:
+    if plots is True:
+        return "key"
+    if plots is False:
+        return "none"
+    if plots not in PLOT_SETS:
+        raise ConfigError(f"plots: {plots!r} is not one of {', '.join(PLOT_SETS)}")
+    return str(plots)
+
+
+def write_outputs(out: Path, base: BilateralScenario, recs: list[dict], meta: dict, plots: bool | str = True,
                   executor: _cf.Executor | None = None) -> None:
     """Write results.json/csv, scenario.toml, sweep.json, report.md and the plots into ``out`` (the plots
     drawn by ``executor``'s workers when given: the sweep's pool, idle by then)."""
@@ -881,7 +898,8 @@ def write_outputs(out: Path, base: BilateralScenario, recs: list[dict], meta: di
     _write_text(out / "results.csv", results_csv(recs))
     _write_scenario(out, base)
     meta = dict(meta)
-    meta["plots"] = _plots(out, recs, meta, executor) if plots else []
+    which = _plot_set(plots)
+    meta["plots"] = _plots(out, recs, meta, executor, which) if which != "none" else []
     _write_text(out / "sweep.json", json.dumps(to_jsonable(meta), indent=2, allow_nan=False,
                                                ensure_ascii=False) + "\n")
     _write_text(out / "report.md", report_md(base, recs, meta))
@@ -1013,9 +1031,13 @@ def report_md(base: BilateralScenario, recs: list[dict], meta: dict) -> str:
              f"1 rad, push-hold-retract) with "
              + (", ".join(changed) if changed else "no changes")
              + f"; duration {base.duration_s:g} s, dt {base.dt_s:g} s, slave force limit "
-               f"{base.slave.force_limit * 1e3:g} mN·m, base seed {base.seed} (full base scenario: "
-               f"`scenario.toml`).")
+               f"{base.slave.force_limit * 1e3:g} mN·m (what b's reflex holds the contact force to; a and c "
+               f"have no force limit), base seed {base.seed} (full base scenario: `scenario.toml`).")
     L.append("")
+    if "overview.png" in (meta.get("plots") or []):
+        L.append("![The architectures at a glance: where each is stable, peak force over the limit, tracking "
+                 "error, drag during the approach](overview.png)")
+        L.append("")
     delays = ", ".join(_num(d) for d in grid["delays_ms"])
     vary_txt = "".join(f" x {v['key']} {', '.join(_num(x) if isinstance(x, (int, float)) else str(x) for x in v['values'])}"
                        for v in grid.get("vary", []))
@@ -1190,17 +1212,115 @@ def summary_table(recs: list[dict]) -> str:
 # ---- plots
 
 
-def _plots(out: Path, recs: list[dict], meta: dict, executor: _cf.Executor | None = None) -> list[str]:
-    """One PNG per metric that varies across the runs (:func:`constant_metrics` are stated in report.md
-    instead), against delay (symlog x), one line per architecture, loss and --vary case; returns the names."""
+def _plots(out: Path, recs: list[dict], meta: dict, executor: _cf.Executor | None = None,
+           which: str = "key") -> list[str]:
+    """``overview.png`` (:func:`_plot_overview`), then one PNG per metric that varies across the runs
+    (:func:`constant_metrics` are stated in report.md instead; ``which="key"``: only :data:`KEY_METRICS`),
+    against delay (symlog x), one line per architecture, loss and --vary case; returns the names."""
     same = constant_metrics(recs, meta.get("metrics", []))
-    jobs = [(str(out), k, recs, meta) for k in meta.get("metrics", []) if k not in same]
+    keys = [k for k in meta.get("metrics", []) if k not in same and (which == "all" or k in KEY_METRICS)]
+    jobs = [(str(out), OVERVIEW, recs, meta)] + [(str(out), k, recs, meta) for k in keys]
     if executor is not None:
         try:
-            return [name for name in executor.map(_plot_metric, jobs) if name]
+            return [name for name in executor.map(_plot_job, jobs) if name]
         except _cf.process.BrokenProcessPool:  # a worker died during the runs: draw here instead
             pass
-    return [name for name in map(_plot_metric, jobs) if name]
+    return [name for name in map(_plot_job, jobs) if name]
+
+
+OVERVIEW = "<overview>"
+
+
+def _plot_job(job: tuple[str, str, list[dict], dict]) -> str | None:
+    return _plot_overview(job) if job[1] == OVERVIEW else _plot_metric(job)
+
+
+def _plot_overview(job: tuple[str, str, list[dict], dict]) -> str | None:
+    """``overview.png``: the architectures side by side at a glance. Left, where each is stable (a cell per
+    delay and loss, and --vary case: green stable, red not, grey failed; drawn as categories, never as a line);
+    right, against delay, the peak slave force over its limit (with the limit and the 1.1x goal as lines),
+    the RMS position error and the drag felt during the approach, one line per architecture and loss."""
+    out_s, _, recs, meta = job
+    from experiments import figures  # selects the Agg backend before any pyplot import
+    from matplotlib.colors import ListedColormap
+    from matplotlib.figure import Figure
+    from matplotlib.ticker import NullLocator
+
+    grid = meta["grid"]
+    units = meta.get("units", {})
+    vk = vary_keys(recs)
+    cases = _distinct(case_of(r, vk) for r in recs)
+    by_point = {(r["arch"], r["delay_ms"], r["loss"], case_of(r, vk)): r for r in recs}
+    delays, losses, archs = grid["delays_ms"], grid["losses"], grid["archs"]
+    colors = {"a": "tab:blue", "b": "tab:red", "c": "tab:green"}
+    styles = ["-", "--", ":", "-."]
+    fig = Figure(figsize=(13.0, 7.0), dpi=figures.DPI)
+    gs = fig.add_gridspec(3, 2, width_ratios=[1.0, 1.25])
+    # stability region
+    ax = fig.add_subplot(gs[:, 0])
+    rows = [(a, x, c) for a in archs for x in losses for c in cases]
+    cell = []
+    for key in rows:
+        line = []
+        for d in delays:
+            r = by_point.get((key[0], d, key[1], key[2]))
+            line.append(3 if r is None else 2 if r.get("error") else 1 if r.get("stable") is True else 0)
+        cell.append(line)
+    cmap = ListedColormap(["#d62728", "#2ca02c", "#7f7f7f", "#ffffff"])
+    ax.imshow(cell, cmap=cmap, vmin=-0.5, vmax=3.5, aspect="auto", interpolation="nearest")
+    ax.set_xticks(range(len(delays)), [_num(d) for d in delays], fontsize=8)
+    ax.set_yticks(range(len(rows)), [f"{a} ({ARCH_NAMES.get(a, a)}), loss {_num(x)}"
+                                     + (f", {_case_text(c)}" if c else "") for a, x, c in rows], fontsize=7)
+    for i in range(1, len(delays)):                     # the cells drawn apart
+        ax.axvline(i - 0.5, color="w", linewidth=0.8)
+    for i in range(1, len(rows)):
+        ax.axhline(i - 0.5, color="w", linewidth=0.8)
+    for i in range(1, len(archs)):                      # a rule between the architectures
+        ax.axhline(i * len(losses) * len(cases) - 0.5, color="k", linewidth=1.2)
+    ax.set_xlabel("one-way delay, each direction [ms]")
+    ax.set_title("Where each architecture is stable (green yes, red no, grey failed run)", fontsize=9)
+    # curves
+    def curve(axc, key: str, title: str, scale_key: str | None = None, per_limit: bool = False):
+        u, scale = _shown_unit(units.get(key))
+        for a in archs:
+            for j, (x, c) in enumerate([(x, c) for x in losses for c in cases]):
+                ys = []
+                for d in delays:
+                    r = by_point.get((a, d, x, c), {})
+                    v, lim = r.get(key), r.get("force_limit")
+                    if per_limit:
+                        ok = isinstance(v, (int, float)) and isinstance(lim, (int, float)) and lim > 0
+                        ys.append(float(v) / float(lim) if ok else math.nan)
+                    else:
+                        ys.append(float(v) * scale if isinstance(v, (int, float)) else math.nan)
+                axc.plot(delays, ys, linestyle=styles[j % len(styles)], marker="o", markersize=3,
+                         color=colors.get(a), label=f"{a}, loss {_num(x)}" + (f", {_case_text(c)}" if c else ""))
+        if per_limit:
+            axc.axhline(1.0, color="k", linewidth=1.0, alpha=0.7)
+            axc.axhline(1.1, color="k", linewidth=0.8, linestyle=":", alpha=0.7)
+            axc.set_ylabel("x the limit", fontsize=8)
+        else:
+            axc.set_ylabel(u, fontsize=8)
+        axc.set_xscale("symlog", linthresh=1.0)
+        axc.set_xlim(left=0.0)
+        axc.set_xticks(delays, [_num(d) for d in delays], fontsize=7)
+        axc.xaxis.set_minor_locator(NullLocator())
+        axc.grid(True, which="both", alpha=0.3)
+        axc.set_title(title, fontsize=9)
+
+    a1 = fig.add_subplot(gs[0, 1])
+    curve(a1, "peak_slave_force", "Peak slave contact force over its limit (line: the limit; dotted: 1.1x, "
+                                  "the goal)", per_limit=True)
+    a1.legend(fontsize=6, ncol=len(archs), loc="best")
+    curve(fig.add_subplot(gs[1, 1]), "rms_position_error", "RMS position tracking error")
+    a3 = fig.add_subplot(gs[2, 1])
+    curve(a3, "drag_approach", "Drag felt during the approach")
+    a3.set_xlabel("one-way delay, each direction [ms]")
+    fig.suptitle("Delay sweep overview: " + ", ".join(f"{a} {ARCH_NAMES.get(a, a)}" for a in archs), fontsize=11)
+    fig.subplots_adjust(left=0.17, right=0.98, bottom=0.08, top=0.91, wspace=0.22, hspace=0.45)
+    name = "overview.png"
+    fig.savefig(Path(out_s) / name)
+    return name
 
 
 def constant_metrics(recs: list[dict], keys: Sequence[str]) -> dict[str, Any]:
@@ -1211,6 +1331,30 @@ def constant_metrics(recs: list[dict], keys: Sequence[str]) -> dict[str, Any]:
         if recs and len(vals) == 1:
             out[k] = recs[0].get(k)
     return out
+
+
+#: plot titles in words (a metric not named here: its key with spaces)
+METRIC_TITLES = {
+    "rms_position_error": "RMS position tracking error", "max_position_error": "largest position tracking error",
+    "rms_force_error": "RMS force tracking error", "peak_slave_force": "peak contact force of the slave",
+    "steady_contact_force": "mean contact force in the hold", "first_contact_overshoot": "first-contact overshoot",
+    "free_motion_drag": "drag felt in free motion (all of it)", "drag_approach": "drag felt during the approach",
+    "drag_retract": "drag felt during the retraction", "felt_stiffness_ratio": "felt / true wall stiffness",
+    "felt_force_ratio_hold": "felt / true contact force in the hold", "energy_net_out_max": "largest energy the "
+    "system put out (passivity)", "stable": "stable over the whole run", "bounded": "every signal bounded",
+    "oscillating": "an oscillation anywhere in the run", "release_settled": "at rest 1 s after letting go",
+}
+
+
+def metric_title(k: str) -> str:
+    return METRIC_TITLES.get(k, k.replace("_", " "))
+
+
+def _dodge(delays: Sequence[float], j: int, n: int) -> list[float]:
+    """The delays shifted a little apart for series ``j`` of ``n`` (on the symlog axis), so that equal curves
+    do not hide each other."""
+    off = (j - (n - 1) / 2) * (0.025 if n > 1 else 0.0)   # 2.5 % of the delay per series (linear below 1 ms)
+    return [d + 0.5 * off if d < 1.0 else d * (1.0 + off) for d in delays]
 
 
 def _plot_metric(job: tuple[str, str, list[dict], dict]) -> str | None:
@@ -1239,24 +1383,37 @@ def _plot_metric(job: tuple[str, str, list[dict], dict]) -> str | None:
     ax = fig.add_subplot(1, 1, 1)
     ys_all = []
     series = [(x, c) for x in grid["losses"] for c in cases]
-    for a in grid["archs"]:
+    n_series = len(grid["archs"]) * len(series)
+    for ia, a in enumerate(grid["archs"]):
         for j, (x, c) in enumerate(series):
             ys, unstable = [], []
             for d in delays:
-                v = by_point[(a, d, x, c)].get(k)
+                r = by_point.get((a, d, x, c), {})
+                v = r.get(k)
                 y = float(v) * scale if isinstance(v, (int, float)) else math.nan
                 ys.append(y)
-                unstable.append(by_point[(a, d, x, c)].get("stable") is not True)
+                unstable.append(r.get("stable") is not True)
             ys_all += [y for y in ys if math.isfinite(y)]
-            ax.plot(delays, ys, linestyle=styles[j % len(styles)], marker=markers[j % len(markers)],
-                    markersize=4, color=colors.get(a),
+            js = ia * len(series) + j
+            xs = _dodge(delays, js, n_series)
+            if is_bool:            # a yes/no verdict: points on two rows, never a line between yes and no
+                ys = [y + (js - (n_series - 1) / 2) * 0.03 if math.isfinite(y) else y for y in ys]
+            ax.plot(xs, ys, linestyle="none" if is_bool else styles[j % len(styles)],
+                    marker=markers[j % len(markers)], markersize=5 if is_bool else 4, color=colors.get(a),
                     label=f"{a}, loss {_num(x)}" + (f", {_case_text(c)}" if c else ""))
-            xu = [d for d, y, us in zip(delays, ys, unstable) if us and math.isfinite(y)]
+            xu = [d for d, y, us in zip(xs, ys, unstable) if us and math.isfinite(y)]
             yu = [y for y, us in zip(ys, unstable) if us and math.isfinite(y)]
-            if xu:
+            if xu and not is_bool:
                 ax.plot(xu, yu, linestyle="none", marker="x", markersize=9, color="k")
+    if k == "peak_slave_force":    # the reflex's limit and issue 9's 1.1x goal, as lines
+        lim = next((r.get("force_limit") for r in recs if isinstance(r.get("force_limit"), (int, float))), None)
+        if lim:
+            ax.axhline(lim * scale, color="tab:red", linewidth=1.0, alpha=0.7,
+                       label=f"slave force limit {_num(lim * scale)} {u} (b's reflex)")
+            ax.axhline(1.1 * lim * scale, color="tab:red", linewidth=0.8, linestyle=":", alpha=0.7,
+                       label="1.1x the limit (goal)")
     ax.set_xscale("symlog", linthresh=1.0)
-    ax.set_xlim(left=0.0)
+    ax.set_xlim(left=-0.1 if n_series > 1 else 0.0)
     ax.set_xticks(delays, [_num(d) for d in delays])  # the grid's delays, written as numbers
     ax.xaxis.set_minor_locator(NullLocator())
     pos = [y for y in ys_all if y > 0]
@@ -1266,8 +1423,10 @@ def _plot_metric(job: tuple[str, str, list[dict], dict]) -> str | None:
         ax.set_yticks([0, 1], ["no", "yes"])
         ax.set_ylim(-0.1, 1.1)
     ax.set_xlabel("one-way delay, each direction [ms]")
-    ax.set_ylabel(f"{k} [{u}]" if u else k)
-    ax.set_title(f"{k} against delay (x: not stable)", fontsize=10)
+    ax.set_ylabel(f"{metric_title(k)} [{u}]" if u else metric_title(k), fontsize=8)
+    ax.set_title(f"{metric_title(k)[:1].upper() + metric_title(k)[1:]} against delay"
+                 + ("" if is_bool else " (x: not stable)") + (" (series shifted apart a little)"
+                                                               if n_series > 1 else ""), fontsize=10)
     ax.grid(True, which="both", alpha=0.3)
     ax.legend(fontsize=7, ncol=len(grid["archs"]), loc="best")
     fig.subplots_adjust(left=0.12, right=0.98, bottom=0.12, top=0.92)  # tight_layout would double the cost

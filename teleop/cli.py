@@ -360,7 +360,7 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
     out = _prepare_out_dir(args.out, "sweep")
     try:
         recs = sweep.run_sweep(base, archs, delays, losses, workers=args.workers, out_dir=out,
-                               progress=not args.no_progress, vary=vary)
+                               progress=not args.no_progress, vary=vary, plots=args.plots)
     except sweep.SweepInterrupted as e:
         return _sweep_interrupted(e)
     return _sweep_done(recs, out, base.duration_s)
@@ -406,7 +406,8 @@ def _resume_sweep(args: argparse.Namespace) -> int:
         raise ConfigError(f"--workers: must be >= 1, got {args.workers}")
     out = Path(args.resume)
     try:
-        recs, warnings = sweep.resume_sweep(out, workers=args.workers, progress=not args.no_progress)
+        recs, warnings = sweep.resume_sweep(out, workers=args.workers, progress=not args.no_progress,
+                                            plots=args.plots)
     except sweep.SweepInterrupted as e:
         return _sweep_interrupted(e)
     for w in warnings:
@@ -424,8 +425,8 @@ false), the sweep goes on.
 
 Writes into DIR: results.json and results.csv (one row per run: arch, delay_ms, loss, duration_s,
 seed, every metric, error, wall_time_s; non-finite values as null / empty), report.md (tables per
-architecture and the stability boundary), one PNG per metric, scenario.toml (the base scenario) and
-sweep.json (grid, workers, timing, commit, versions).
+architecture and the stability boundary), overview.png and a PNG per headline metric, scenario.toml (the base scenario) and
+sweep.json (grid, workers, timing, commit, versions). --plots all draws every metric that varies.
 
 Each run is appended to DIR/runs.jsonl as it finishes. Ctrl-C stops the workers and writes the runs
 finished so far (results.json, report.md marked interrupted; exit 130); 'teleop sweep --resume DIR'
@@ -492,6 +493,10 @@ def _add_sweep(sub: argparse._SubParsersAction) -> None:
                         "Default: runs/sweep-YYYYmmdd-HHMMSS in the current directory")
     p.add_argument("--no-progress", action="store_true",
                    help="no progress bar on stderr (by default: a bar on a terminal, else a line every ~10 %%)")
+    p.add_argument("--plots", choices=("key", "all", "none"), default="key",
+                   help="PNGs to draw: key (overview.png and each headline metric of report.md that varies), "
+                        "all (also the verdict's diagnostics: oscillation, saturation, energy, windows), "
+                        "none. Default: key")
     p.add_argument("--resume", metavar="DIR", default=None,
                    help="go on with the sweep in DIR (interrupted by Ctrl-C, killed or crashed): its grid, "
                         "scenario and seeds, the runs in DIR/runs.jsonl kept. Only --workers and "

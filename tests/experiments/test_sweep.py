@@ -78,11 +78,26 @@ def test_cli_writes_every_file(cli_run):
     # report.md instead of drawn as flat lines
     varies = {k for k in metric_keys if len({json.dumps(r[k]) for r in recs}) > 1}
     assert "force_limit" in metric_keys and "force_limit" not in varies and "rms_position_error" in varies
-    for k in metric_keys:
-        if k in varies:
+    assert (out / "overview.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    for k in metric_keys:     # by default (--plots key): the headline metrics that vary
+        if k in varies and k in sweep.KEY_METRICS:
             assert (out / f"{k}.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
         else:
             assert not (out / f"{k}.png").exists(), k
+    assert "![The architectures at a glance" in (out / "report.md").read_text(encoding="utf-8")
+
+
+def test_plots_all_draws_every_metric_that_varies(cli_run, tmp_path):
+    _, _, out = cli_run
+    recs, meta = _strict_json(out / "results.json"), _strict_json(out / "sweep.json")
+    sweep.write_outputs(tmp_path, short_base(), recs, meta, plots="all")
+    metric_keys = [k for k in recs[0] if k not in sweep.POINT_COLUMNS + sweep.TAIL_COLUMNS]
+    varies = {k for k in metric_keys if len({json.dumps(r[k]) for r in recs}) > 1}
+    assert varies - set(sweep.KEY_METRICS), "the grid must vary some diagnostic, or this sees nothing"
+    for k in metric_keys:
+        assert (tmp_path / f"{k}.png").exists() == (k in varies), k
+    with pytest.raises(sweep.ConfigError, match="plots"):
+        sweep.write_outputs(tmp_path, short_base(), recs, meta, plots="some")
     report = (out / "report.md").read_text(encoding="utf-8")
     assert "## The same in every run (not plotted)" in report and "`force_limit` = 30 mN·m" in report
     assert "Stability boundary" in report and "[mrad]" in report and "on 1 worker" in report
