@@ -38,6 +38,12 @@ clean:
 ## make compose-demo: the demo as containers (docker-compose.yml): builds the image (BASE=IMAGE overrides its
 ## base, BASE=local builds on a Debian base made here with debootstrap; RELAY=1 runs master -> link -> slave),
 ## runs it, checks it like `make demo`, prints the run folder and tears everything down (docs/compose.md)
+.PHONY: test-browser
+## make test-browser: the live web viewer looked at in headless Chromium (needs Debian's chromium and
+## chromium-driver; 1-2 minutes on 2 cores: not part of make test)
+test-browser: $(STAMP)
+	TELEOP_BROWSER_TEST=1 $(BIN)/python -m pytest -q tests/teleop/test_web_view.py
+
 .PHONY: compose-demo test-compose
 ## make test-compose: the compose tests including the demo on a real Docker engine (started here if installed;
 ## 2-4 minutes: not part of make test)

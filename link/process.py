@@ -42,7 +42,7 @@ from common.params import Params
 from common.provenance import git_commit, versions
 from link.node import Node
 
-#: Telemetry channels, one Rerun entity each under /<side>/ (the blueprint groups position, force, timing/link).
+#: Telemetry channels, one Rerun entity each under /<side>/ (the blueprint: common.runtime.recorder.RerunSink._blueprint).
 CHANNELS = ("position/true", "position/measured", "position/peer", "force/peer", "force/true", "force/estimated",
             "control/u", "control/mode", "link/safe", "link/age_ms", "timing/lateness_us", "timing/held")
 FLUSH_S = 0.25
@@ -220,7 +220,7 @@ def _run(role, build_side, scenario_cls, args) -> int:
     log_path = out / f"{role}.ticklog"
     try:
         child = TelemetryProcess(CHANNELS, capacity_ticks=int(LOG_RING_S / dt), dt_s=dt, interval_s=FLUSH_S,
-                                 blueprint=(role == "master" and mode != "off"), recording_id=rec_id,
+                                 blueprint=(mode != "off"), recording_id=rec_id,
                                  app_id="teleop", side=role, mode=mode, url=url, path=path, log_path=log_path,
                                  log_meta={"side": role, "session": args.session, "pid": os.getpid(),
                                            "start_at": args.start_at})
@@ -409,7 +409,8 @@ def _run(role, build_side, scenario_cls, args) -> int:
             print(f"teleop-{role}: Rerun got {tstats['sent']} of {tstats['recorded']} rows (decimated under load; "
                   f"the tick log has all {tstats.get('logged')})", flush=True)
         if mode == "save" and path:
-            print(f"teleop-{role}: Rerun recording {path} (open it with: rerun {path})", flush=True)
+            from common.runtime.recorder import view_command
+            print(f"teleop-{role}: Rerun recording {path} (open it with: {view_command([path])})", flush=True)
     if summary["messages_received"] == 0:
         print(f"teleop-{role}: error: the run never heard its peer (0 messages received)", file=sys.stderr)
         return 4

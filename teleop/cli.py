@@ -278,8 +278,10 @@ def _add_demo(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE", help=_SET_HELP)
     p.add_argument("--duration-s", type=float, default=None, help="run time in s. Default: the scenario's (15 s)")
     p.add_argument("--rerun", default=None, metavar="MODE",
-                   help="spawn | save | off for both processes. Default: spawn when a display and the viewer "
-                        "exist, else save")
+                   help="spawn | serve | save | off for both processes: spawn the native viewer (needs a display), "
+                        "serve both sides live to the web viewer in a browser (prints its URL; for headless hosts, "
+                        "over an SSH tunnel), save .rrd files, or nothing. Default: spawn when a display and the "
+                        "viewer exist, else save")
     p.add_argument("--secure", metavar="DIR", default=None,
                    help="run both processes with the secure profile made by 'teleop pki init DIR' (mutual TLS, "
                         "access control by certificate name, signed messages; see docs/security.md). "

@@ -21,7 +21,6 @@ from __future__ import annotations
 import json
 import math
 import os
-import shutil
 import signal
 import socket
 import subprocess
@@ -34,6 +33,7 @@ from pathlib import Path
 import numpy as np
 
 from common.params import ConfigError
+from common.runtime.recorder import view_command
 from teleop.keys import KeyControl
 from teleop.metrics import FORCE_LIMIT_FACTOR, WORKSPACE_MARGIN  # noqa: F401  (one rule for the demo and teleop metrics)
 from teleop.metrics import safety_faults as _safety_faults
@@ -49,8 +49,71 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
+def _viewer_binary() -> str | None:
+    """The rerun viewer: rerun-sdk's bundled binary (found without PATH: ``make demo`` runs without
+    ``.venv/bin`` on it), else ``rerun`` on PATH."""
+    from common.runtime.recorder import _find_viewer
+    return _find_viewer()
+
+
 def _viewer_available() -> bool:
-    return bool(os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")) and shutil.which("rerun") is not None
+    return bool(os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")) and _viewer_binary() is not None
+
+
+#: how long the web viewer may take to listen, s (5-8 s seen on a loaded 2-core machine)
+SERVE_START_TIMEOUT_S = 30.0
+
+
+class WebViewer:
+    """``--rerun serve``: the bundled viewer as a Rerun relay with its web viewer, on loopback
+    (``rerun --serve-web --bind 127.0.0.1``): both sides stream into it live (``--rerun connect=URL``) as one
+    recording, and a browser on ``url`` shows them. Started before the sides, stopped after the report (on a
+    terminal, once the user presses Enter)."""
+
+    def __init__(self, out: Path) -> None:
+        exe = _viewer_binary()
+        if exe is None:
+            raise ConfigError("--rerun serve: no rerun viewer binary (rerun-sdk's rerun_cli/rerun, or rerun on PATH)")
+        self.grpc_port, self.web_port = _free_port(), _free_port()
+        self.log_path = out / "viewer.log"
+        env = dict(os.environ, RERUN_ANALYTICS="0")
+        with open(self.log_path, "w") as log:
+            self.proc = subprocess.Popen(
+                [exe, "--serve-web", "--bind", "127.0.0.1", "--port", str(self.grpc_port), "--web-viewer-port",
+                 str(self.web_port), "--server-memory-limit", "25%"],
+                stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, env=env, start_new_session=True)
+        from urllib.parse import quote
+        self.grpc_url = f"rerun+http://127.0.0.1:{self.grpc_port}/proxy"
+        self.url = f"http://127.0.0.1:{self.web_port}/?url={quote(self.grpc_url, safe='')}"
+        self._wait()
+
+    def _wait(self) -> None:
+        end = time.monotonic() + SERVE_START_TIMEOUT_S
+        pending = {self.grpc_port, self.web_port}
+        while pending:
+            if self.proc.poll() is not None:
+                raise ConfigError(f"--rerun serve: the viewer exited ({self.proc.returncode}) while starting; "
+                                  f"see {self.log_path}")
+            for port in list(pending):
+                try:
+                    socket.create_connection(("127.0.0.1", port), timeout=0.5).close()
+                    pending.discard(port)
+                except OSError:
+                    pass
+            if pending and time.monotonic() > end:
+                self.stop()
+                raise ConfigError(f"--rerun serve: the viewer did not listen on 127.0.0.1:{sorted(pending)} "
+                                  f"within {SERVE_START_TIMEOUT_S:g} s; see {self.log_path}")
+            time.sleep(0.1)
+
+    def stop(self) -> None:
+        if self.proc.poll() is None:
+            self.proc.terminate()
+            try:
+                self.proc.wait(timeout=5)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait()
 
 
 def run_demo(out: Path | None = None, scenario: str | None = None, overrides=(), duration_s: float | None = None,
@@ -70,8 +133,8 @@ def run_demo(out: Path | None = None, scenario: str | None = None, overrides=(),
     sc = load_scenario(BilateralScenario, scenario, overrides)
     if duration_s is not None and not (duration_s > 0 and math.isfinite(duration_s)):
         raise ConfigError(f"--duration-s: must be a positive number of seconds, got {duration_s!r}")
-    if rerun is not None and rerun not in ("spawn", "save", "off"):
-        raise ConfigError(f"--rerun: expected spawn, save or off, got {rerun!r}")
+    if rerun is not None and rerun not in ("spawn", "save", "off", "serve"):
+        raise ConfigError(f"--rerun: expected spawn, serve, save or off, got {rerun!r}")
     if timeout_s is None:     # a fixed 150 s cut every run longer than about 90 s short (found by the campaign)
         timeout_s = (duration_s if duration_s is not None else sc.duration_s) + 60.0 + 60.0
     del sc
@@ -90,11 +153,27 @@ def run_demo(out: Path | None = None, scenario: str | None = None, overrides=(),
     if duration_s is not None:
         common += ["--duration-s", repr(duration_s)]
     common += list(extra_args)
+    web = WebViewer(out) if rerun == "serve" else None
+    if web is not None and not quiet:
+        print(f"demo: live view in a browser: {web.url}", flush=True)
+        print(f"demo: (from another machine: ssh -L {web.web_port}:127.0.0.1:{web.web_port} -L "
+              f"{web.grpc_port}:127.0.0.1:{web.grpc_port} THIS_HOST, then open the same URL)", flush=True)
+    try:
+        return _run_sides(out, duration_s, rerun, web, common, endpoint, session, secure, ready_at,
+                          timeout_s, quiet)
+    finally:
+        if web is not None:
+            web.stop()
+
+
+def _run_sides(out, duration_s, rerun, web, common, endpoint, session, secure, ready_at, timeout_s,
+               quiet) -> int:
     procs = {}
     logs = {}
     for role in ("slave", "master"):
         (out / role).mkdir(exist_ok=True)
-        side_rerun = rerun if rerun != "save" else f"save={out / role / (role + '.rrd')}"
+        side_rerun = (f"save={out / role / (role + '.rrd')}" if rerun == "save" else
+                      f"connect={web.grpc_url}" if web is not None else rerun)
         args = [sys.executable, "-m", role, *common, "--out", str(out / role), "--rerun", side_rerun]
         args += ["--listen", endpoint] if role == "slave" else ["--connect", endpoint]
         logs[role] = open(out / role / "process.log", "w")
@@ -120,7 +199,19 @@ def run_demo(out: Path | None = None, scenario: str | None = None, overrides=(),
             keys.close()
     for f in logs.values():
         f.close()
-    return _report(out, procs, rc, quiet, interrupted=bool(interrupted))
+    code = _report(out, procs, rc, quiet, interrupted=bool(interrupted))
+    if web is not None and not quiet and not interrupted and sys.stdin.isatty():
+        print(f"demo: the viewer keeps serving the run at {web.url}; press Enter (or Ctrl-C) to stop it",
+              flush=True)
+        try:
+            sys.stdin.readline()
+        except KeyboardInterrupt:
+            pass
+    return code
+
+
+#: after Ctrl-C, how long the sides may take to stop and write their summaries before they are terminated, s
+INTERRUPT_GRACE_S = 30.0
 
 
 def _wait(procs: dict, timeout_s: float, pause=time.sleep, interrupted: list | None = None) -> dict:
@@ -136,6 +227,12 @@ def _wait(procs: dict, timeout_s: float, pause=time.sleep, interrupted: list | N
         for p in procs.values():
             if p.poll() is None:
                 p.send_signal(signal.SIGINT)
+        # they stop through their safe state and write their summaries: give them the time a loaded host
+        # needs (a master SIGTERMed at once after the SIGINT, then killed 10 s later, left no summary beside
+        # a browser viewing the demo)
+        end = time.monotonic() + INTERRUPT_GRACE_S
+        while time.monotonic() < end and any(p.poll() is None for p in procs.values()):
+            time.sleep(0.05)
     for p in procs.values():
         if p.poll() is None:
             p.terminate()
@@ -236,7 +333,7 @@ def _report(out: Path, procs: dict, rc: dict, quiet: bool, interrupted: bool = F
                   f" stable {metrics['stable']}")
         rrds = sorted(str(p) for p in out.rglob("*.rrd"))
         if rrds:
-            print("Rerun recordings (open all together: rerun " + " ".join(rrds) + ")")
+            print("Rerun recordings (open both together: " + view_command(rrds) + ")")
         print(f"exit codes: master {rc.get('master')}, slave {rc.get('slave')}")
         print(f"run folder: {out}")
     if interrupted:

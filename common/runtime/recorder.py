@@ -172,6 +172,15 @@ def _has_display() -> bool:
     return bool(os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY"))
 
 
+def view_command(paths) -> str:
+    """A command that opens these recordings in the native viewer, runnable as printed: the venv's ``rerun``
+    launcher (or the bundled binary) by its path, since ``.venv/bin`` is often not on PATH."""
+    import shlex
+    exe = os.path.join(os.path.dirname(sys.executable), "rerun")
+    exe = exe if os.path.exists(exe) else (_find_viewer() or "rerun")
+    return " ".join(shlex.quote(str(w)) for w in [exe, *paths])
+
+
 def _find_viewer() -> str | None:
     """The rerun viewer binary: the one rerun-sdk ships (rerun_cli/rerun), else ``rerun`` on PATH."""
     try:
@@ -402,7 +411,7 @@ class RerunSink:
             return False
 
     def send_blueprint(self, sides: Sequence[str] = ("master", "slave")) -> bool:
-        """Position, force and timing panels (time-series views over every side's group), time panel on ``time``."""
+        """The panels of :meth:`_blueprint`, time panel on ``time``."""
         if self._rec is None:
             return False
         try:
@@ -417,19 +426,31 @@ class RerunSink:
     def _blueprint(sides: Sequence[str]):
         import rerun.blueprint as rrb
 
-        def view(name: str, groups: Sequence[str]) -> rrb.TimeSeriesView:
+        """One quantity and unit per panel, so that each axis can be read (issue 12: lateness in us, age in ms
+        and 0/1 flags shared one axis): position and force; the motor current and the age of the peer data the
+        law used; the 0/1 flags (safe state, held tick) and the slave's mode (0-3); each side's loop lateness
+        in its own panel (the two loops have their own clocks and budgets). Every side's series in every
+        panel but the lateness ones; the side panels are collapsed to leave the plots the width."""
+
+        def view(name: str, paths: Sequence[str], only: Sequence[str] | None = None) -> rrb.TimeSeriesView:
             return rrb.TimeSeriesView(
-                name=name, origin="/", contents=[f"+ /{s}/{g}/**" for g in groups for s in sides]
+                name=name, origin="/", contents=[f"+ /{s}/{p}" for p in paths for s in (only or sides)]
             )
 
         return rrb.Blueprint(
             rrb.Vertical(
-                view("position", ["position"]),
-                view("force", ["force"]),
-                view("timing", ["timing", "link", "telemetry"]),
+                rrb.Horizontal(view("position [rad]", ["position/**"]), view("force [N·m]", ["force/**"])),
+                rrb.Horizontal(view("motor current [A]", ["control/u"]),
+                               view("age of the peer data used [ms]", ["link/age_ms"])),
+                rrb.Horizontal(view("safe state, held tick (0/1); slave mode (0-3)",
+                                    ["link/safe", "timing/held", "control/mode"]),
+                               view("telemetry decimation (1 = every tick)", ["telemetry/**"])),
+                rrb.Horizontal(*[view(f"{s} loop lateness [µs]", ["timing/lateness_us"], only=[s]) for s in sides]),
+                row_shares=[3, 2, 2, 2],
             ),
+            rrb.BlueprintPanel(state="collapsed"),
+            rrb.SelectionPanel(state="collapsed"),
             rrb.TimePanel(timeline="time"),
-            collapse_panels=False,
         )
 
     def close(self) -> None:

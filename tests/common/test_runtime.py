@@ -137,8 +137,12 @@ def test_realtime_clock_phase_offsets_the_grid():
 
 
 def test_realtime_clock_counts_late_ticks(monkeypatch):
-    """Lateness above the threshold counts as a miss: make the sleep itself overshoot by 0.7 periods."""
-    period_ns = 1_000_000
+    """Lateness above the threshold counts as a miss: make the sleep itself overshoot by 0.7 periods.
+
+    The period is 50 ms so that the 0.3 periods between that lateness and a skipped tick (15 ms) hold on a
+    loaded host: with 1 ms (0.3 ms of margin) a busy machine turned most late ticks into skipped ones (3 of 10
+    late, seen beside a browser viewer), a different count for the same rule."""
+    period_ns = 50_000_000
     c = RealtimeClock(period_ns / 1e9)
     real_sleep = c._sleep_until
     monkeypatch.setattr(c, "_sleep_until", lambda d: real_sleep(d + 7 * period_ns // 10))
@@ -147,7 +151,7 @@ def test_realtime_clock_counts_late_ticks(monkeypatch):
     s = c.stats()
     assert s["late"] >= 8  # the odd one may be an oversleep on a loaded machine
     assert s["misses"] >= s["late"]
-    assert s["lateness_p50_us"] >= 650.0
+    assert s["lateness_p50_us"] >= 0.65 * period_ns / 1e3
 
 
 # -- realtime_setup ------------------------------------------------------------------------------------------

@@ -1,0 +1,126 @@
+"""``teleop demo --rerun serve``: both sides streamed live into the web viewer, looked at in a real browser.
+
+Headless Chromium (Debian's chromium and chromium-driver, driven by selenium; software WebGL through
+SwiftShader, ../RECIPES: "Web viewer in headless Chromium") opens the URL the demo prints while the sides run,
+and the screenshot is read back: the blueprint puts each side's loop lateness in its own panel on the bottom
+row (master left, slave right), so the master's series colour must be drawn in the bottom-left panel and the
+slave's in the bottom-right one, and neither in the other's (the cross-check is what makes a mixed-up or
+missing side fail). Without a browser the test skips and says what to install. It takes 45-105 s on 2 cores
+(the page's WebAssembly viewer loads for 35-40 s beside the two real-time loops), so it runs with
+``make test-browser``, not ``make test``.
+"""
+
+from __future__ import annotations
+
+import os
+import re
+import shutil
+import signal
+import subprocess
+import sys
+import threading
+import time
+
+import numpy as np
+import pytest
+
+ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
+DRIVER = shutil.which("chromedriver")
+
+#: each side's loop-lateness series colour (common.runtime.recorder._PALETTE, channel 10 of 12 -> index 0)
+MASTER_RGB, SLAVE_RGB = (31, 119, 180), (255, 127, 14)
+
+
+def _browser():
+    if os.environ.get("TELEOP_BROWSER_TEST", "0") != "1":
+        pytest.skip("the browser test runs with `make test-browser` (TELEOP_BROWSER_TEST=1): 1-2 minutes here")
+    try:
+        from selenium import webdriver
+        from selenium.webdriver.chrome.options import Options
+        from selenium.webdriver.chrome.service import Service
+        from selenium.common.exceptions import TimeoutException  # noqa: F401
+    except ImportError:
+        pytest.skip("selenium is not installed (pip install -e '.[dev]')")
+    if not CHROMIUM or not DRIVER:
+        pytest.skip("no headless browser: apt-get install chromium chromium-driver")
+    return webdriver, Options, Service
+
+
+def _count(region: np.ndarray, rgb) -> int:
+    return int((np.abs(region - np.array(rgb)).sum(axis=2) < 40).sum())
+
+
+def test_served_demo_shows_both_sides_live_in_a_browser(tmp_path):
+    webdriver, Options, Service = _browser()
+    from selenium.common.exceptions import TimeoutException
+    env = dict(os.environ, CI="1", RERUN_ANALYTICS="0", XDG_CONFIG_HOME=str(tmp_path / "xdg"),
+               XDG_DATA_HOME=str(tmp_path / "xdg"), XDG_CACHE_HOME=str(tmp_path / "xdg"))
+    demo = subprocess.Popen([sys.executable, "-m", "teleop.cli", "demo", "--rerun", "serve", "--duration-s", "150",
+                             "--out", str(tmp_path / "run")], stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                            text=True, env=env, cwd=ROOT)
+    lines: list[str] = []
+    url = None
+    t_end = time.monotonic() + 90
+    for line in demo.stdout:
+        lines.append(line)
+        m = re.search(r"live view in a browser: (http://127\.0\.0\.1:\d+/\?url=\S+)", line)
+        if m:
+            url = m.group(1)
+            break
+        if time.monotonic() > t_end:
+            break
+    rest = threading.Thread(target=lambda: lines.extend(demo.stdout), daemon=True)
+    rest.start()
+    driver = None
+    try:
+        assert url, "the demo printed no web viewer URL:\n" + "".join(lines)
+        assert "rerun%2Bhttp%3A%2F%2F127.0.0.1%3A" in url          # the viewer's own gRPC relay, on loopback
+        o = Options()
+        for a in ("--headless", "--no-sandbox", "--disable-background-networking", "--disable-component-update",
+                  "--disable-sync", "--no-first-run", "--enable-unsafe-swiftshader", "--window-size=1600,900",
+                  f"--user-data-dir={tmp_path / 'chrome'}", "--host-resolver-rules=MAP * ~NOTFOUND , EXCLUDE 127.0.0.1"):
+            o.add_argument(a)
+        o.binary_location = CHROMIUM
+        o.page_load_strategy = "none"          # look at the page while it loads, not after
+        driver = webdriver.Chrome(options=o, service=Service(DRIVER))
+        driver.get(url)
+        shot = tmp_path / "live.png"
+        m_left = s_right = 0
+        left = right = np.zeros((1, 1, 3), int)
+        for _ in range(40):                    # the page loads (35-40 s on 2 busy cores), the data streams in
+            time.sleep(2)
+            try:
+                driver.save_screenshot(str(shot))
+            except TimeoutException:          # the renderer is busy loading the viewer (10 s): look again
+                continue
+            from matplotlib.image import imread
+            im = (imread(str(shot))[..., :3] * 255).astype(int)
+            h, w, _ = im.shape
+            bottom = im[int(0.55 * h):int(0.85 * h)]
+            left, right = bottom[:, :w // 2], bottom[:, w // 2:]
+            m_left, s_right = _count(left, MASTER_RGB), _count(right, SLAVE_RGB)
+            if m_left > 150 and s_right > 150:
+                break
+        assert m_left > 150, f"the master's lateness panel (bottom left) shows no master data ({m_left} px)"
+        assert s_right > 150, f"the slave's lateness panel (bottom right) shows no slave data ({s_right} px)"
+        assert _count(left, SLAVE_RGB) < m_left / 5 and _count(right, MASTER_RGB) < s_right / 5, \
+            "each lateness panel must hold its own side only"
+        if os.environ.get("TELEOP_BROWSER_SHOT"):    # README's picture: TELEOP_BROWSER_SHOT=docs/images/x.png
+            shutil.copyfile(shot, os.environ["TELEOP_BROWSER_SHOT"])
+    finally:
+        if driver is not None:
+            driver.quit()
+        if demo.poll() is None:
+            demo.send_signal(signal.SIGINT)        # seen: no need to run the rest (Ctrl-C: both sides stop, exit 130)
+        demo.wait(timeout=150)
+        rest.join(timeout=5)
+    assert demo.returncode in (0, 130), "".join(lines)[-3000:]
+    for role in ("master", "slave"):
+        import json
+        s = json.loads((tmp_path / "run" / role / "summary.json").read_text())
+        tel = s["rerun"]["telemetry"]
+        # streamed to the viewer (under the browser's load some rows are decimated and a final flush may time
+        # out: counted in the summary, printed by the side; the tick log keeps every row)
+        assert s["rerun"]["mode"] == "connect" and tel["sent"] > 0, tel
+        assert s["ticks_logged"] == s["ticks_run"]
