@@ -41,7 +41,8 @@ def _two_pushes() -> HandParams:
 def _scenario(arch: str) -> BilateralScenario:
     return BilateralScenario(
         arch=arch, duration_s=18.0, hold_window_s=(4.5, 6.0),
-        master=MasterParams(hand=_two_pushes()),
+        # the thesis's master law (no virtual damper: experiments.ch5_scaled.THESIS_DAMPING)
+        master=MasterParams(hand=_two_pushes(), virtual_damping_nms_per_rad=0.0),
         slave=SlaveParams(wall=WallParams(side=1, stiffness=2.0, damping=0.002, position=constant(1.0)),
                           force_limit=0.03))
 

@@ -99,15 +99,25 @@ def _raised_cosine(top_rad: float, period_s: float, start_s: float = 1.0) -> Tra
                       phase_rad=-math.pi / 2, start_s=start_s)
 
 
-def hybrid_scenario(top_rad: float, force_limit: float, duration_s: float, arch: str = "b") -> BilateralScenario:
+def hybrid_scenario(top_rad: float, force_limit: float, duration_s: float, arch: str = "b",
+                    virtual_damping_nms_per_rad: float | None = None) -> BilateralScenario:
     """Ex 1/Ex 2: the operator turns the master 0 -> ``top_rad`` -> 0 every 8 s from t = 1 s; the obstacle's
     surface at 10 nm (``alpha top_rad`` - 10 nm of would-be penetration at the top). ``arch`` "c" runs the
-    task-based law (SCALED_TASK) on the same motion instead."""
+    task-based law (SCALED_TASK) on the same motion instead. ``virtual_damping_nms_per_rad``: the master's
+    virtual damper (None: the project's default; 0: the thesis's law, which the experiments run)."""
     wall = WallParams(side=1, stiffness=OBSTACLE_STIFFNESS, damping=0.0, position=constant(10e-9))
+    hand = HandParams(stiffness=0.5, damping=0.01, intent=_raised_cosine(top_rad, 8.0))
+    master = MasterParams(hand=hand) if virtual_damping_nms_per_rad is None else MasterParams(
+        hand=hand, virtual_damping_nms_per_rad=virtual_damping_nms_per_rad)
     return BilateralScenario(
-        arch=arch, duration_s=duration_s, alpha=1e-9, beta=1e-4, task=SCALED_TASK,
-        master=MasterParams(hand=HandParams(stiffness=0.5, damping=0.01, intent=_raised_cosine(top_rad, 8.0))),
+        arch=arch, duration_s=duration_s, alpha=1e-9, beta=1e-4, task=SCALED_TASK, master=master,
         slave=pea_slave(wall, force_limit=force_limit), hold_window_s=(4.0, 6.0))
+
+
+#: The thesis's master law in its experiments: no virtual damper. With the default one (1.35e-4 N·m·s/rad) the
+#: damping force at the operator's 0.5 rad/s, ~7e-5 N·m, is larger than this scaled felt force (a few 1e-5 N·m),
+#: and fig5.11's force tracking read 941 % instead of <= 30 % (found 2026-12-22: the damper came after the claim).
+THESIS_DAMPING = 0.0
 
 
 def _obstacle(hit_s: float, back_s: float, hold_m: float) -> WallParams:
@@ -138,7 +148,8 @@ def task_scenario(hit_s: float = 22.0, back_s: float = 48.0, duration_s: float =
 class ScaledHybridScenario(Params):
     """Scaled force-hybrid run (Ex 1 / Ex 2) plus the figure windows."""
 
-    bilateral: BilateralScenario = param(factory=lambda: hybrid_scenario(25.0, 3.0, 17.0),
+    bilateral: BilateralScenario = param(factory=lambda: hybrid_scenario(25.0, 3.0, 17.0,
+                                                                         virtual_damping_nms_per_rad=THESIS_DAMPING),
                                          help="the bilateral run (RE-40 master, PEA slave)")
     magnify_s: tuple[float, ...] = param((4.0, 6.0), unit="s", help="magnified window (around the first push)")
     steady_margin: float = param(0.2, unit="1", help="steady contact: alpha x_m beyond the limit's penetration by "
@@ -373,6 +384,7 @@ def _wall_pos(b: BilateralScenario, t: float) -> float:
 register(Experiment("fig5.11", "Scaled RE-40 -> PEA force-hybrid, unconstrained (reduces to force-position)",
                     "5.11-5.12", ScaledHybridScenario(), run_fig511))
 register(Experiment("fig5.13", "Scaled RE-40 -> PEA force-hybrid, the reflex holds the force limit",
-                    "5.13-5.15", ScaledHybridScenario(bilateral=hybrid_scenario(35.0, 1.0, 17.0)), run_fig513))
+                    "5.13-5.15", ScaledHybridScenario(bilateral=hybrid_scenario(
+                        35.0, 1.0, 17.0, virtual_damping_nms_per_rad=THESIS_DAMPING)), run_fig513))
 register(Experiment("fig5.21", "Scaled RE-40 -> PEA task-based control with a moving obstacle",
                     "5.21-5.22", ScaledTaskScenario(), run_fig521))

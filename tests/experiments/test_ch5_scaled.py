@@ -80,3 +80,20 @@ def test_moving_obstacle_is_felt():
     assert tim["fall_half_s"] <= 0.02
     ef = rec["f_m"][hold] + b.beta * fs[hold]
     assert math.sqrt(np.mean(ef ** 2)) <= 0.02 * steady
+
+
+def test_the_thesis_experiments_run_the_thesis_master_law():
+    """Every chapter-5 experiment whose master renders force (a, b) runs the thesis's SMFC, without the
+    project's virtual damper (a later addition for a released master): with it, fig5.11's force tracking read
+    941 % of the felt force against its <= 30 % claim (the damping force at the operator's speed is larger
+    than this scaled felt force)."""
+    from experiments import framework
+    framework.load_all()
+    seen = []
+    for name, exp in framework._registry.items():
+        sc = getattr(exp.default_scenario, "bilateral", exp.default_scenario)
+        if not name.startswith("fig5.") or getattr(sc, "arch", None) not in ("a", "b"):
+            continue
+        seen.append(name)
+        assert sc.master.virtual_damping_nms_per_rad == 0.0, name
+    assert {"fig5.11", "fig5.13"} <= set(seen), seen
