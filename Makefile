@@ -22,6 +22,16 @@ demo: $(STAMP)
 	$(BIN)/python -m teleop.warm
 	$(BIN)/teleop demo
 
+## make view: open the newest demo's recordings in the native viewer (needs a display; RUN=DIR for another
+## run folder; on a headless host use 'teleop demo --rerun serve' and a browser instead)
+.PHONY: view
+view: $(STAMP)
+	@run="$(RUN)"; [ -n "$$run" ] || run=$$(ls -td runs/demo-* 2>/dev/null | head -1); \
+	 [ -n "$$run" ] || { echo "make view: no runs/demo-* folder yet: run 'make demo' first" >&2; exit 2; }; \
+	 files=$$(find "$$run" -name '*.rrd' | sort); \
+	 [ -n "$$files" ] || { echo "make view: no .rrd files under $$run" >&2; exit 2; }; \
+	 echo "$(BIN)/rerun $$files"; exec $(BIN)/rerun $$files
+
 ## make test: the test suite
 test: $(STAMP)
 	$(BIN)/python -m teleop.warm
