@@ -81,7 +81,17 @@ def _fmt_value(v: object) -> str:
     if isinstance(v, list):
         s = "[" + ", ".join(_fmt_value(x) for x in v[:8]) + (", ..." if len(v) > 8 else "") + "]"
         return s
+    if isinstance(v, dict):          # e.g. a share per mode: "position 0.4, force 0.6"
+        return ", ".join(f"{k} {_fmt_value(x)}" for k, x in list(v.items())[:8]) + (", ..." if len(v) > 8 else "")
     return str(v)
+
+
+#: units that are printed as nothing: a ratio or count ("1"), a yes/no ("bool")
+_NO_UNIT = {"1", "bool", ""}
+
+
+def _unit_suffix(unit: object) -> str:
+    return "" if unit is None or str(unit) in _NO_UNIT else f" {unit}"
 
 
 def _display_path(p: str) -> str:
@@ -98,7 +108,7 @@ def _print_summary(summary: dict) -> None:
     if claims:
         print("claims:")
         for c in claims:
-            unit = f" {c['unit']}" if c.get("unit") else ""
+            unit = _unit_suffix(c.get("unit"))
             measured = c.get("measured_raw") if c.get("measured_nonfinite") else _fmt_value(c["measured"])
             print(f"  {'PASS' if c['pass'] else 'FAIL'}  {c['claim']}: measured {measured}{unit} "
                   f"{c['op']} {_fmt_value(c['bound'])}{unit}")
@@ -110,8 +120,7 @@ def _print_summary(summary: dict) -> None:
         print("metrics:")
         items = list(metrics.items())
         for k, v in items[:_MAX_METRIC_LINES]:
-            unit = f" {units[k]}" if units.get(k) else ""
-            print(f"  {k} = {_fmt_value(v)}{unit}")
+            print(f"  {k} = {_fmt_value(v)}{_unit_suffix(units.get(k))}")
         if len(items) > _MAX_METRIC_LINES:
             print(f"  ... {len(items) - _MAX_METRIC_LINES} more in summary.json")
     if summary.get("figures"):

@@ -166,3 +166,22 @@ def test_installed_console_script_help():
         assert word in p.stdout
     p = subprocess.run([str(exe), "experiment", "run"], capture_output=True, text=True, timeout=60)
     assert p.returncode == 2 and "teleop experiment run: error:" in p.stderr and "Traceback" not in p.stderr
+
+
+def test_summary_values_print_with_their_units_or_none():
+    """A ratio (unit "1") or a yes/no prints bare, a share per mode as words, a physical value with its unit
+    (issue 12: "Dimensionless values print with unit '1'; mode_fraction prints as a raw dict")."""
+    import contextlib
+    import io
+    summary = {"experiment": "x", "title": "t", "thesis_figures": "-", "claims": [
+        {"claim": "share", "measured": 0.25, "op": "<=", "bound": 0.5, "unit": "1", "pass": True}],
+        "metrics": {"ratio": 0.5, "stable": True, "peak": 0.03, "mode_fraction": {"position": 0.4, "force+": 0.6}},
+        "units": {"ratio": "1", "stable": "bool", "peak": "N·m"}, "figures": [], "notes": {},
+        "run": {"out_dir": "/tmp/x"}}
+    buf = io.StringIO()
+    with contextlib.redirect_stdout(buf):
+        cli._print_summary(summary)
+    out = buf.getvalue()
+    assert "measured 0.25 <= 0.5\n" in out
+    assert "  ratio = 0.5\n" in out and "  stable = true\n" in out and "  peak = 0.03 N·m\n" in out
+    assert "  mode_fraction = position 0.4, force+ 0.6\n" in out
