@@ -1280,7 +1280,7 @@ def _plot_overview(job: tuple[str, str, list[dict], dict]) -> str | None:
     ax.set_xlabel("one-way delay, each direction [ms]")
     ax.set_title("Where each architecture is stable (green yes, red no, grey failed run)", fontsize=9)
     # curves
-    def curve(axc, key: str, title: str, scale_key: str | None = None, per_limit: bool = False):
+    def curve(axc, key: str, title: str, per_limit: bool = False):
         u, scale = _shown_unit(units.get(key))
         for a in archs:
             for j, (x, c) in enumerate([(x, c) for x in losses for c in cases]):

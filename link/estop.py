@@ -383,16 +383,15 @@ class EstopLatch:
             self.events.append({"tick": tick, "kind": kind, "source": source, "event_id": event_id,
                                 "sender": sender, "latency_ms": latency_ms})
 
-    def offer(self, cmd: EstopCommand, frame: bytes | None, tick: int, now_s: float,
-              latency_known: bool = True) -> bool:
-        """Apply ``cmd`` if it is newer than the last command applied; True if it was applied.
-        ``latency_known=False``: the command's issue time is not on this clock (an event logs no latency)."""
+    def offer(self, cmd: EstopCommand, frame: bytes | None, tick: int, now_s: float) -> bool:
+        """Apply ``cmd`` if it is newer than the last command applied; True if it was applied. An issue time of
+        0 is "not on this clock" (a stop file older than the boot): its event logs no latency."""
         if cmd.event_id <= self.event_id:
             return False
         self.event_id = cmd.event_id
         self.frame = frame
         latency = (now_s - cmd.issued_s) * 1e3
-        latency_ms = latency if latency_known and cmd.issued_s > 0.0 and 0.0 <= latency < 1e7 else None   # another host's clock: meaningless
+        latency_ms = latency if cmd.issued_s > 0.0 and 0.0 <= latency < 1e7 else None   # another host's clock: meaningless
         if cmd.command == STOP:
             if not self.active:
                 self.active = True
@@ -526,9 +525,9 @@ class Estop:
         self._apply(msg, bytes(f), tick, now_s)
         self._ack(msg, addr)
 
-    def _apply(self, msg: EstopCommand, frame: bytes, tick: int, now_s: float, latency_known: bool = True) -> None:
+    def _apply(self, msg: EstopCommand, frame: bytes, tick: int, now_s: float) -> None:
         """Offer ``msg`` to the latch; forward it when it was applied."""
-        if self.latch.offer(msg, frame, tick, now_s, latency_known):
+        if self.latch.offer(msg, frame, tick, now_s):
             self._applied_at_s = now_s
             self.forwarded += 1
             if self.channel is not None:
@@ -544,7 +543,6 @@ class Estop:
             age_s = max(0.0, (time.time_ns() - st.st_mtime_ns) * 1e-9)   # mtime: the wall clock
             # a file older than this clock's origin (the host booted since it was written) cannot be placed
             # on it: the stop is sent as issued at 0 ("not on this clock"), and no latency is logged for it
-            on_clock = after or now_s - age_s > 0.0
             issued = min(max(0.0, now_s - age_s), 1e10) if not after else min(now_s, 1e10)
             eid = min(max(int(st.st_mtime_ns), self.latch.event_id + 1, after + 1, 1), _U63)
             cmd = EstopCommand(sender=FILE_SENDER_PREFIX + (self.name or "side"), event_id=eid, command=STOP,
@@ -553,7 +551,7 @@ class Estop:
         except Exception:       # cannot happen for a valid name; the loop must not die of it
             return
         self.file_stops += 1
-        self._apply(cmd, frame, tick, now_s, latency_known=bool(on_clock))
+        self._apply(cmd, frame, tick, now_s)
 
     def _ack(self, msg: EstopCommand, addr) -> None:
         """Tell the sender (``addr``: local socket address, None: Zenoh) what this side now holds."""

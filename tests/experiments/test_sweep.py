@@ -71,7 +71,6 @@ def test_cli_writes_every_file(cli_run):
     # scenario.toml is the base scenario as run: it loads back into the same scenario
     data = tomllib.loads((out / "scenario.toml").read_text(encoding="utf-8"))
     assert merge(BilateralScenario(), data) == short_base()
-    # one PNG per metric, real PNG files
     metric_keys = [k for k in recs[0] if k not in sweep.POINT_COLUMNS + sweep.TAIL_COLUMNS]
     assert metric_keys and "stable" in metric_keys
     # one PNG per metric that varies across the runs; the constant ones (the force limit, ...) are stated in
@@ -84,7 +83,12 @@ def test_cli_writes_every_file(cli_run):
             assert (out / f"{k}.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
         else:
             assert not (out / f"{k}.png").exists(), k
-    assert "![The architectures at a glance" in (out / "report.md").read_text(encoding="utf-8")
+    report = (out / "report.md").read_text(encoding="utf-8")
+    assert "![The architectures at a glance" in report
+    assert "## The same in every run (not plotted)" in report and "`force_limit` = 30 mN·m" in report
+    assert "Stability boundary" in report and "[mrad]" in report and "on 1 worker" in report
+    for a in ARCHS:
+        assert f"## Architecture {a}" in report
 
 
 def test_plots_all_draws_every_metric_that_varies(cli_run, tmp_path):
@@ -98,11 +102,6 @@ def test_plots_all_draws_every_metric_that_varies(cli_run, tmp_path):
         assert (tmp_path / f"{k}.png").exists() == (k in varies), k
     with pytest.raises(sweep.ConfigError, match="plots"):
         sweep.write_outputs(tmp_path, short_base(), recs, meta, plots="some")
-    report = (out / "report.md").read_text(encoding="utf-8")
-    assert "## The same in every run (not plotted)" in report and "`force_limit` = 30 mN·m" in report
-    assert "Stability boundary" in report and "[mrad]" in report and "on 1 worker" in report
-    for a in ARCHS:
-        assert f"## Architecture {a}" in report
 
 
 def test_results_cover_the_grid_with_finite_metrics(cli_run):
