@@ -20,6 +20,15 @@ disables the output stage, usually with dynamic braking. So does this drive:
   every replay peaks at 1.000x: ``tests/link/test_overload.py``). A shorter timeout is accepted; then
   the side's law restarts from what the drive applied whenever the watchdog acted
   (:func:`slave.side.slave_restart_law_k`);
+* the **held-command ceiling**: a law may set, with each command, the largest magnitude the drive may hold
+  for it while the loop is away (a servo drive's torque-limit register). The slave's reflex (architecture b)
+  sets it in its force modes to the current that holds its force limit against the wall at rest
+  (``force_limit / K_t``, 1.82 A for the RE-40 at 30 mN·m): a stall shorter than the timeout then rides
+  through on the held command, but never on more than that current. Without it one lockstep run of issue 9's
+  384-run stall grid peaked at 1.104x the limit: the reflex had just entered force mode with its current
+  rising (1.62 -> 1.96 A), a 4-ms stall held 1.912 A and the slave kept pushing into the wall; with the
+  ceiling it peaks at 1.047x. 0 = no ceiling (position modes, the master, the PEA); ``hold`` ignores it (it
+  reproduces the runaway); ``hold_ceiling = false`` turns it off;
 * ``on_timeout``:
   - ``"brake"`` (default): dynamic braking. For the RE-40 the winding is shorted through
     ``brake_resistance_ohm``: the back-EMF drives the current ``i = -K_t v / R`` (``K_t`` = the back-EMF
@@ -62,6 +71,9 @@ class DriveParams(Params):
     on_timeout: str = param("brake", choices=ON_TIMEOUT,
                             help="brake: dynamic braking (RE-40) / 0 V (PEA); coast: output off; hold: keep "
                                  "the stale command (unsafe; reproduces the runaway)")
+    hold_ceiling: bool = param(True, help="a law may cap what a stall holds (the slave's reflex in a force "
+                                          "mode: the current that holds its force limit at rest; see "
+                                          "common/drive.py); false: the full command is held")
     brake_resistance_ohm: float = param(0.1, unit="ohm",
                                         help="RE-40 dynamic braking: winding plus braking-circuit resistance "
                                              "(not in Table A.1; 0.1 ohm stops the rotor in ~5 ms)",
@@ -73,10 +85,12 @@ class DriveParams(Params):
 
 
 #: P layout of a :class:`Drive` (``Drive.P``) and S layout (``Drive.S``)
-DR_TIMEOUT, DR_ON_TIMEOUT, DR_R, DR_HAS_EMF, DR_EMF, DR_LIMIT = range(6)
-DR_P_SIZE = 6
-DR_U_CMD, DR_STALE, DR_LAST, DR_TIMEOUTS, DR_ACTED, DR_RESTARTS = range(6)   # DR_LAST < 0: no step yet
-DR_S_SIZE = 6
+DR_TIMEOUT, DR_ON_TIMEOUT, DR_R, DR_HAS_EMF, DR_EMF, DR_LIMIT, DR_CEIL_ON = range(7)
+DR_P_SIZE = 7
+# DR_LAST < 0: no step yet; DR_CEIL: the held-command ceiling the law set with its last command (0: none);
+# DR_CEILED: held ticks on which the ceiling cut the command
+DR_U_CMD, DR_STALE, DR_LAST, DR_TIMEOUTS, DR_ACTED, DR_RESTARTS, DR_CEIL, DR_CEILED = range(8)
+DR_S_SIZE = 8
 ON_BRAKE, ON_COAST, ON_HOLD = range(3)
 
 
@@ -102,6 +116,11 @@ def drive_stale(p, s, velocity):
         s[DR_ACTED] += 1.0
         if s[DR_STALE] == p[DR_TIMEOUT] + 1.0:
             s[DR_TIMEOUTS] += 1.0
+        return u
+    c = s[DR_CEIL]
+    if c > 0.0 and int(p[DR_ON_TIMEOUT]) != ON_HOLD and (u > c or u < -c):
+        s[DR_CEILED] += 1.0
+        return c if u > c else -c
     return u
 
 
@@ -193,7 +212,8 @@ class Drive:
         self.back_emf = back_emf_constant
         self.limit = limit
         self.P = np.array([self.timeout_ticks, ON_TIMEOUT.index(p.on_timeout), p.brake_resistance_ohm,
-                           back_emf_constant is not None, back_emf_constant or 0.0, limit], dtype=float)
+                           back_emf_constant is not None, back_emf_constant or 0.0, limit,
+                           float(p.hold_ceiling)], dtype=float)
         self.S = np.zeros(DR_S_SIZE) if S is None else S
         self.S[:] = 0.0
         self.S[DR_LAST] = -1.0
@@ -203,6 +223,8 @@ class Drive:
     timeouts = _field(DR_TIMEOUTS, int)          # times the command watchdog fired
     acted_ticks = _field(DR_ACTED, int)          # held ticks on which the drive braked or coasted instead of holding
     restarts = _field(DR_RESTARTS, int)          # law restarts: after an overload safe state or a watchdog action
+    ceiling = _field(DR_CEIL, float)             # the held-command ceiling set with the last command (0: none)
+    ceiled_ticks = _field(DR_CEILED, int)        # held ticks on which the ceiling cut the held command
 
     @property
     def last_step_tick(self) -> int | None:
@@ -230,4 +252,4 @@ class Drive:
     def summary(self) -> dict:
         return {"command_timeout_ms": self.p.command_timeout_ms, "on_timeout": self.p.on_timeout,
                 "watchdog_fired": self.timeouts, "ticks_braked_or_coasted": self.acted_ticks,
-                "law_restarts": self.restarts}
+                "law_restarts": self.restarts, "ticks_held_at_ceiling": self.ceiled_ticks}

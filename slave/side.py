@@ -56,7 +56,7 @@ import numpy as np
 
 from common.bilateral import (PeerSample, SideArrays, SlaveHybridLaw, SlavePositionLaw, TaskLaw, slave_hybrid_step,
                               slave_position_step, task_step)
-from common.drive import (DR_P_SIZE, DR_S_SIZE, DR_U_CMD, Drive, drive_acted_k, drive_brake, drive_resume,
+from common.drive import (DR_CEIL, DR_CEIL_ON, DR_EMF, DR_P_SIZE, DR_S_SIZE, DR_U_CMD, Drive, drive_acted_k, drive_brake, drive_resume,
                           drive_stale, restart_law_k)
 from common.environment import evaluate, pack_trajectory, trajectory_eval
 from common.jit import kernel
@@ -70,7 +70,7 @@ from common.sensors import _BLOCK as NOISE_BLOCK
 # the parameters live in common/sides.py (shared with the master's process); re-exported here
 from common.sides import (PEA_MRC, PEA_PC, PEA_WALL_STIFFNESS, PLANT_KINDS, SlaveParams,  # noqa: F401
                           pea_hybrid, pea_slave)
-from common.smc import HC_MODE, MF_P_SIZE, MF_S_SIZE, SMMRC, smmrc_step
+from common.smc import HC_MODE, MODE_POSITION, MF_P_SIZE, MF_S_SIZE, SMMRC, smmrc_step
 
 ARCH_CODES = {"a": 0, "b": 1, "c": 2}
 
@@ -264,6 +264,11 @@ def slave_step_kernel(P, S, tick, peer_position, peer_force, peer_age_ticks, has
     else:
         xw, vw = trajectory_eval(wall, t)
         drive_s[DR_U_CMD] = u
+        # the reflex in a force mode: a stall may hold no more than the current that holds the limit at rest
+        # (law_p[1]: the force limit; common/drive.py, "held-command ceiling")
+        od = int(P[SP_O_DRIVE])
+        drive_s[DR_CEIL] = (law_p[1] / P[od + DR_EMF]
+                            if arch == 1 and mode != MODE_POSITION and P[od + DR_CEIL_ON] != 0.0 else 0.0)
         S[SS_U] = _apply(P, S, u, xw, vw)
         S[SS_U_IN] = S[SS_U]
     S[SS_F_HAT], S[SS_X_MEAS] = f_hat, x_meas

@@ -141,6 +141,60 @@ def test_a_short_timeout_restarts_the_law_from_what_the_drive_applied():
     assert np.all(rec["f_s"][72000:78000] > 0.9 * LIMIT)          # back on the wall at the limit
 
 
+#: the one run of issue 9's 384-run stall grid (``teleop sweep --arch b --delay-ms 0,5,20,100 --loss 0,0.1,0.3
+#: --vary node.exchange_every=1,4 --vary miss.fraction=0.05,0.1,0.2,0.3 --vary miss.run_ms=2,3,4,5``) that
+#: passed 1.1x the limit: 0 ms, no loss, every-tick exchange, 10 % of ticks missed in runs of up to 5 ms
+STALL_GRID_POINT = ("b", 0.0, 0.0, (("node.exchange_every", "1"), ("miss.fraction", "0.1"), ("miss.run_ms", "5")),
+                    1851346153)
+
+
+def _stall_grid_peak(*sets: str) -> float:
+    from experiments import sweep
+    from experiments.fused import run_nodes_fused
+    arch, delay, loss, case, seed = STALL_GRID_POINT
+    base = apply_overrides(BilateralScenario(), list(sets)) if sets else BilateralScenario()
+    sc = sweep.point_scenario(base, arch, delay, loss, seed, case)
+    mm, ms = sweep.point_misses(sc, case)
+    rec = run_nodes_fused(sc, mm, ms)
+    return float(np.nanmax(np.abs(rec["f_s"])) / sc.slave.force_limit)
+
+
+def test_a_stall_just_after_entering_force_mode_holds_no_more_than_the_limit_current():
+    """The constructed failing case first: without the held-command ceiling, a 4 ms stall right after the
+    reflex entered force mode (its current rising 1.62 -> 1.96 A) holds 1.912 A and the slave pushes on into
+    the wall: 1.104x the limit (seen). With the ceiling (the current that holds the limit at rest,
+    ``force_limit / K_t`` = 1.82 A) the same stall peaks at 1.047x (seen)."""
+    without = _stall_grid_peak("slave.drive.hold_ceiling=false")
+    with_ceiling = _stall_grid_peak()
+    print(f"peak / limit: {without:.4f} without the ceiling, {with_ceiling:.4f} with it")
+    assert without > 1.1
+    assert with_ceiling <= 1.06
+
+
+def test_hold_ceiling_caps_only_a_held_command():
+    from common.drive import Drive
+    kt = 0.01645
+    d = Drive(DriveParams(), 1e-4, kt, 10.0)
+    d.command(1.912)
+    d.ceiling = 0.03 / kt
+    assert d.stale(0.5) == pytest.approx(0.03 / kt)          # within the timeout: held, at most the ceiling
+    d.command(-3.0)
+    assert d.stale(0.5) == pytest.approx(-0.03 / kt)          # either sign
+    d.command(1.0)
+    assert d.stale(0.5) == 1.0                                # below the ceiling: held as commanded
+    assert d.ceiled_ticks == 2 and d.summary()["ticks_held_at_ceiling"] == 2
+    for _ in range(60):                                       # past the timeout the watchdog brakes as before
+        u = d.stale(0.5)
+    assert u == pytest.approx(-kt * 0.5 / 0.1)
+    h = Drive(DriveParams(on_timeout="hold"), 1e-4, kt, 10.0)
+    h.command(1.912)
+    h.ceiling = 0.03 / kt
+    assert h.stale(0.5) == 1.912                              # "hold" keeps the stale command (the runaway case)
+    d0 = Drive(DriveParams(), 1e-4, kt, 10.0)
+    d0.command(5.0)
+    assert d0.stale(0.5) == 5.0                               # no ceiling set (0): the full command
+
+
 def test_stale_output_closed_form():
     p = DriveParams(command_timeout_ms=1.0, brake_resistance_ohm=0.1)
     kt = 0.01645
