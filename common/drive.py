@@ -40,6 +40,20 @@ disables the output stage, usually with dynamic braking. So does this drive:
   - ``"hold"``: the command is held however long the loop is late (the behaviour before this drive existed;
     kept to reproduce the runaway, never a default).
 
+* the **trips** (RE-40 only; a piezo stack's travel is microns): the drive's own overspeed and travel
+  protection, checked on every tick whether or not the loop ran, on the encoder (its speed through a 1 ms
+  low-pass; one count a tick is 31 rad/s raw). Past ``trip_speed_rad_s`` (slave 30, master 100 rad/s), or
+  with a slave workspace set, ``trip_overtravel_rad`` outside it, the drive latches and brakes (dynamic
+  braking, as above) until the process ends, whatever it is commanded; summary.json's ``drive.tripped`` and
+  the console say why and when, and the sweep's verdict calls such a run unstable. The case that asked for it:
+  architecture b against a 50 N·m/rad wall (25x the default) approached at 2 rad/s, 10 % of ticks missed in
+  runs of up to 3-5 ms: the reflex bounced off the wall harder each time until the slave flew off to 15,000
+  rad; with the trip it stops at 1.016 rad (``tests/link/test_drive_trip.py``). The defaults sit above
+  every run that is fine: the default sweep grid peaks at 12.4 rad/s (an unstable run of a), stable runs of
+  the stall and stiff-wall grids at 6 rad/s, the scaled PEA scenario's master at 46 rad/s. The trip bounds
+  the travel, not the force: the impacts before it (1.7-34x the force limit there) are the control's to
+  prevent (issue 11).
+
 When the loop comes back, the law resumes from what the motor actually got (``u_{k-1}`` = the applied input:
 the bumpless rule of DESIGN "Known traps"), with its derivatives taken over the real time elapsed
 (``n`` ticks, :meth:`common.smc.SMPC.step`).
@@ -50,6 +64,7 @@ the bumpless rule of DESIGN "Known traps"), with its derivatives taken over the 
 from __future__ import annotations
 
 import dataclasses
+import math
 
 import numpy as np
 
@@ -74,6 +89,16 @@ class DriveParams(Params):
     hold_ceiling: bool = param(True, help="a law may cap what a stall holds (the slave's reflex in a force "
                                           "mode: the current that holds its force limit at rest; see "
                                           "common/drive.py); false: the full command is held")
+    trip_speed_rad_s: float | None = param(30.0, unit="rad/s",
+                                           help="RE-40 overspeed trip: the encoder's speed (1 ms low-pass) "
+                                                "past this brakes the motor and latches until the process "
+                                                "ends (none = off; see common/drive.py)",
+                                           min=0.0, min_exclusive=True)
+    trip_overtravel_rad: float | None = param(0.5, unit="rad",
+                                              help="RE-40 slave with a workspace: the encoder reading this far "
+                                                   "outside workspace_min_rad..workspace_max_rad trips the "
+                                                   "drive as overspeed does (none = off)",
+                                              min=0.0)
     brake_resistance_ohm: float = param(0.1, unit="ohm",
                                         help="RE-40 dynamic braking: winding plus braking-circuit resistance "
                                              "(not in Table A.1; 0.1 ohm stops the rotor in ~5 ms)",
@@ -85,12 +110,21 @@ class DriveParams(Params):
 
 
 #: P layout of a :class:`Drive` (``Drive.P``) and S layout (``Drive.S``)
-DR_TIMEOUT, DR_ON_TIMEOUT, DR_R, DR_HAS_EMF, DR_EMF, DR_LIMIT, DR_CEIL_ON = range(7)
-DR_P_SIZE = 7
+DR_TIMEOUT, DR_ON_TIMEOUT, DR_R, DR_HAS_EMF, DR_EMF, DR_LIMIT, DR_CEIL_ON, DR_DT, DR_VF_A, DR_TRIP_V, DR_TRIP_LO, \
+    DR_TRIP_HI = range(12)
+DR_P_SIZE = 12
 # DR_LAST < 0: no step yet; DR_CEIL: the held-command ceiling the law set with its last command (0: none);
 # DR_CEILED: held ticks on which the ceiling cut the command
-DR_U_CMD, DR_STALE, DR_LAST, DR_TIMEOUTS, DR_ACTED, DR_RESTARTS, DR_CEIL, DR_CEILED = range(8)
-DR_S_SIZE = 8
+# DR_TRIP: why the drive tripped (TRIP_*; 0: it has not), at DR_TRIP_TICK, the speed or position that tripped it
+# DR_TRIP_VALUE; DR_XP / DR_HAS_XP: the last encoder reading; DR_VF: the filtered speed
+(DR_U_CMD, DR_STALE, DR_LAST, DR_TIMEOUTS, DR_ACTED, DR_RESTARTS, DR_CEIL, DR_CEILED, DR_TRIP, DR_TRIP_TICK,
+ DR_TRIP_VALUE, DR_XP, DR_HAS_XP, DR_VF) = range(14)
+DR_S_SIZE = 14
+TRIP_NONE, TRIP_OVERSPEED, TRIP_BELOW, TRIP_ABOVE = range(4)
+TRIP_NAMES = {TRIP_OVERSPEED: "overspeed", TRIP_BELOW: "below its workspace", TRIP_ABOVE: "above its workspace"}
+#: the overspeed trip's low-pass on the encoder's differences (one count a tick is 31 rad/s raw for the RE-40's
+#: 2000 counts at 10 kHz; filtered over 1 ms a count's flicker is ~3 rad/s)
+TRIP_SPEED_FILTER_S = 1e-3
 ON_BRAKE, ON_COAST, ON_HOLD = range(3)
 
 
@@ -122,6 +156,42 @@ def drive_stale(p, s, velocity):
         s[DR_CEILED] += 1.0
         return c if u > c else -c
     return u
+
+
+@kernel(forceinline=True)
+def drive_guard(p, s, x_meas, tick):
+    """The drive's own protection, on every tick whether or not the loop ran (a real drive's overspeed and
+    limit-switch faults do not wait for the controller): the encoder's speed through a 1 ms low-pass, and its
+    position against the travel limits. Past either the drive trips: it latches (``DR_TRIP``, the tick and the
+    value) and from then on brakes whatever it is commanded (:func:`drive_trip_output`). Returns whether it
+    is tripped."""
+    if s[DR_TRIP] != 0.0:
+        return True
+    if s[DR_HAS_XP] != 0.0:
+        s[DR_VF] += p[DR_VF_A] * ((x_meas - s[DR_XP]) / p[DR_DT] - s[DR_VF])
+    s[DR_XP], s[DR_HAS_XP] = x_meas, 1.0
+    why, val = TRIP_NONE, 0.0
+    vf = s[DR_VF]
+    if p[DR_TRIP_V] > 0.0 and (vf > p[DR_TRIP_V] or vf < -p[DR_TRIP_V]):
+        why, val = TRIP_OVERSPEED, vf
+    elif x_meas < p[DR_TRIP_LO]:
+        why, val = TRIP_BELOW, x_meas
+    elif x_meas > p[DR_TRIP_HI]:
+        why, val = TRIP_ABOVE, x_meas
+    if why == TRIP_NONE:
+        return False
+    s[DR_TRIP], s[DR_TRIP_TICK], s[DR_TRIP_VALUE] = float(why), float(tick), val
+    return True
+
+
+@kernel(forceinline=True)
+def drive_trip_output(p, velocity):
+    """A tripped drive's output: dynamic braking (RE-40: ``-K_t v / R``, clamped), 0 for a device without
+    back-EMF."""
+    if p[DR_HAS_EMF] == 0.0:
+        return 0.0
+    i = -p[DR_EMF] * velocity / p[DR_R]
+    return p[DR_LIMIT] if i > p[DR_LIMIT] else (-p[DR_LIMIT] if i < -p[DR_LIMIT] else i)
 
 
 @kernel(forceinline=True)
@@ -203,17 +273,26 @@ class Drive:
     law restarts from a fresh state only once the loop keeps time again (``restarts``).
     """
 
-    __slots__ = ("p", "timeout_ticks", "back_emf", "limit", "P", "S")
+    __slots__ = ("p", "dt", "timeout_ticks", "back_emf", "limit", "trip_lo", "trip_hi", "P", "S")
 
     def __init__(self, p: DriveParams, dt_s: float, back_emf_constant: float | None, limit: float,
-                 S: np.ndarray | None = None):
+                 S: np.ndarray | None = None, workspace: tuple[float | None, float | None] = (None, None)):
         self.p = p
+        self.dt = dt_s
         self.timeout_ticks = p.timeout_ticks(dt_s)
         self.back_emf = back_emf_constant
         self.limit = limit
+        # the trips guard a motor (RE-40) only: a piezo stack cannot run away (its travel is microns)
+        motor = back_emf_constant is not None
+        trip_v = p.trip_speed_rad_s if motor and p.trip_speed_rad_s is not None else 0.0
+        margin = p.trip_overtravel_rad if motor else None
+        lo, hi = workspace
+        self.trip_lo = lo - margin if margin is not None and lo is not None else -math.inf
+        self.trip_hi = hi + margin if margin is not None and hi is not None else math.inf
         self.P = np.array([self.timeout_ticks, ON_TIMEOUT.index(p.on_timeout), p.brake_resistance_ohm,
                            back_emf_constant is not None, back_emf_constant or 0.0, limit,
-                           float(p.hold_ceiling)], dtype=float)
+                           float(p.hold_ceiling), dt_s, dt_s / (TRIP_SPEED_FILTER_S + dt_s), trip_v,
+                           self.trip_lo, self.trip_hi], dtype=float)
         self.S = np.zeros(DR_S_SIZE) if S is None else S
         self.S[:] = 0.0
         self.S[DR_LAST] = -1.0
@@ -225,6 +304,23 @@ class Drive:
     restarts = _field(DR_RESTARTS, int)          # law restarts: after an overload safe state or a watchdog action
     ceiling = _field(DR_CEIL, float)             # the held-command ceiling set with the last command (0: none)
     ceiled_ticks = _field(DR_CEILED, int)        # held ticks on which the ceiling cut the held command
+
+    @property
+    def trip(self) -> dict | None:
+        """None, or why and when the drive tripped: ``reason``, ``tick``, ``t_s``, ``value`` (the filtered speed
+        in rad/s or the position in rad that tripped it) and ``limit`` (what it passed)."""
+        why = int(self.S[DR_TRIP])
+        if why == TRIP_NONE:
+            return None
+        limit = {TRIP_OVERSPEED: self.P[DR_TRIP_V], TRIP_BELOW: self.trip_lo, TRIP_ABOVE: self.trip_hi}[why]
+        tick = int(self.S[DR_TRIP_TICK])
+        unit = "rad/s" if why == TRIP_OVERSPEED else "rad"
+        return {"reason": TRIP_NAMES[why], "tick": tick, "t_s": tick * self.dt, "value": float(self.S[DR_TRIP_VALUE]),
+                "limit": float(limit), "unit": unit}
+
+    def guard(self, x_meas: float, tick: int) -> bool:
+        """:func:`drive_guard`: whether the drive is tripped after this tick's encoder reading."""
+        return bool(drive_guard(self.P, self.S, float(x_meas), int(tick)))
 
     @property
     def last_step_tick(self) -> int | None:
@@ -252,4 +348,16 @@ class Drive:
     def summary(self) -> dict:
         return {"command_timeout_ms": self.p.command_timeout_ms, "on_timeout": self.p.on_timeout,
                 "watchdog_fired": self.timeouts, "ticks_braked_or_coasted": self.acted_ticks,
-                "law_restarts": self.restarts, "ticks_held_at_ceiling": self.ceiled_ticks}
+                "law_restarts": self.restarts, "ticks_held_at_ceiling": self.ceiled_ticks,
+                "trip_speed_rad_s": self.p.trip_speed_rad_s if self.back_emf is not None else None,
+                "trip_position_rad": ([v if math.isfinite(v) else None for v in (self.trip_lo, self.trip_hi)]
+                                      if self.back_emf is not None else None),
+                "tripped": self.trip}
+
+
+def trip_message(trip: dict) -> str:
+    """One line for a tripped drive (the console, summary.json's faults)."""
+    what = (f"{abs(trip['value']):.1f} rad/s past its {trip['limit']:g} rad/s trip" if trip["reason"] == "overspeed"
+            else f"{trip['value']:.3f} rad, past its {trip['limit']:g} rad travel limit")
+    return (f"drive tripped ({trip['reason']}: {what}) at t = {trip['t_s']:.4f} s; it braked the motor from "
+            f"then on, whatever it was commanded")

@@ -18,6 +18,11 @@ from __future__ import annotations
 import dataclasses
 
 from common.drive import DriveParams
+
+#: the master's overspeed trip: the operator sets the master's speed, and the scaled PEA scenario (5.7-5.9)
+#: moves it at up to 46 rad/s (its 35 rad stroke at 0.42 Hz); the slave's default (30 rad/s) guards the
+#: environment
+MASTER_TRIP_SPEED_RAD_S = 100.0
 from common.environment import HandParams, WallParams, constant
 from common.observers import ObserverParams
 from common.params import ConfigError, Params, param
@@ -40,8 +45,9 @@ class MasterParams(Params):
     encoder: EncoderParams = param(factory=EncoderParams, help="the master's encoder")
     observer: ObserverParams = param(factory=ObserverParams, help="external torque observer (3.34-3.35)")
     hand: HandParams = param(factory=HandParams, help="the operator's hand and what it intends")
-    drive: DriveParams = param(factory=DriveParams, help="the master's servo amplifier: command watchdog "
-                                                         "(common/drive.py)")
+    drive: DriveParams = param(factory=lambda: DriveParams(trip_speed_rad_s=MASTER_TRIP_SPEED_RAD_S),
+                               help="the master's servo amplifier: command watchdog, overspeed trip "
+                                    "(common/drive.py)")
     force_law: SMFCParams = param(factory=lambda: SMFCParams(d_per_s=300.0, damping_estimate=0.5, lam=1.0,
                                                              sigma_dot_cutoff_rad_s=300.0),
                                   help="SMFC tracking -beta F_s (architectures a, b)")
@@ -95,8 +101,8 @@ class SlaveParams(Params):
     encoder: EncoderParams = param(factory=EncoderParams, help="the slave's encoder")
     observer: ObserverParams = param(factory=ObserverParams, help="external torque observer (3.34-3.35)")
     wall: WallParams = param(factory=WallParams, help="the environment: a unilateral spring-damper wall")
-    drive: DriveParams = param(factory=DriveParams, help="the slave's servo amplifier: command watchdog "
-                                                         "(common/drive.py)")
+    drive: DriveParams = param(factory=DriveParams, help="the slave's servo amplifier: command watchdog, "
+                                                         "overspeed and travel trips (common/drive.py)")
     force_limit: float = param(0.03, unit="N·m (re40) or N (pea)",
                                help="the reflex's contact force limit (architecture b)", min=0.0, min_exclusive=True)
     position_law: SMPCParams = param(factory=lambda: _PC, help="SMPC tracking alpha x_m (architecture a)")

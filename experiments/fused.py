@@ -61,6 +61,9 @@ from slave.side import (SP_O_WALL, SP_O_WALL_N, SP_OS_LAW, SP_OS_PLANT, SS_F_HAT
 #: the records, in run_nodes' order (rows of the kernel's record array)
 KEYS = ("t", "x_m", "x_s", "f_m", "f_s", "u_m", "u_s", "mode", "safe_m", "safe_s", "age_m", "age_s",
         "peer_x_m", "peer_f_m", "peer_x_s", "peer_f_s", "overload_m", "overload_s", "f_m_hat", "f_s_hat")
+#: what :func:`run_nodes_fused` (and :func:`experiments.lockstep.run_nodes`) return: the recorded signals, then the
+#: drives' trips (per tick, derived after the run: :func:`experiments.lockstep.trip_trace`)
+RECORDED_KEYS = KEYS + ("trip_m", "trip_s")
 (R_T, R_XM, R_XS, R_FM, R_FS, R_UM, R_US, R_MODE, R_SM, R_SS, R_AM, R_AS, R_PXM, R_PFM, R_PXS, R_PFS, R_OM,
  R_OS, R_FMH, R_FSH) = range(len(KEYS))
 
@@ -382,4 +385,7 @@ def run_nodes_fused(sc, miss_master: np.ndarray | None = None, miss_slave: np.nd
             raise RuntimeError(f"run_nodes_fused: a frame the compiled decoder does not take at tick {k}")
     if stats is not None:
         stats.update(loop_s=loop_s, setup_s=setup_s, kernel_calls=calls, returns=returns, ticks=n)
-    return {key: rec[i] for i, key in enumerate(KEYS)}
+    from experiments.lockstep import trip_trace
+    out = {key: rec[i] for i, key in enumerate(KEYS)}
+    out["trip_m"], out["trip_s"] = trip_trace(sides[0], n), trip_trace(sides[1], n)
+    return out

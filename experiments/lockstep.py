@@ -156,7 +156,8 @@ def run_nodes(sc: BilateralScenario, miss_master: np.ndarray | None = None,
     ``miss_master`` / ``miss_slave`` (boolean per tick, e.g. :func:`miss_pattern`): ticks that side's loop
     misses, handled as the real-time process handles an overrun (``Node.hold_step``: the plant moves on with
     the held command, the drive's watchdog and the node's overload supervisor act; nothing read or sent).
-    ``overload_m`` / ``overload_s`` record 1 while that node is in its overload safe state.
+    ``overload_m`` / ``overload_s`` record 1 while that node is in its overload safe state, ``trip_m`` /
+    ``trip_s`` 1 from the tick that side's drive tripped (:func:`trip_trace`).
     """
     dt = sc.dt_s
     n, down, new_master, new_slave = node_pair(sc)
@@ -223,7 +224,18 @@ def run_nodes(sc: BilateralScenario, miss_master: np.ndarray | None = None,
             tm.inbox.clear()
         if not s_up:
             ts.inbox.clear()
+    rec["trip_m"], rec["trip_s"] = trip_trace(m, n), trip_trace(s, n)
     return rec
+
+
+def trip_trace(side, n: int) -> np.ndarray:
+    """Per tick, 1 from the tick the side's drive tripped (its overspeed or travel trip, common/drive.py), else 0
+    (the records' ``trip_m`` / ``trip_s``; a restarted side's own drive)."""
+    out = np.zeros(n)
+    trip = side.drive.trip if getattr(side, "drive", None) is not None else None
+    if trip is not None:
+        out[min(n, trip["tick"]):] = 1.0
+    return out
 
 
 def metrics(sc: BilateralScenario, rec: dict[str, np.ndarray]) -> tuple[dict, dict]:

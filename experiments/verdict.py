@@ -194,6 +194,9 @@ class Verdict:
     release: dict = dataclasses.field(default_factory=lambda: {"release_s": None, "settled": True, "judged": False,
                                                                "settle_s": 0.0, "motion_x_m": 0.0,
                                                                "motion_x_s": 0.0})
+    #: when each side's drive tripped (its overspeed or travel trip, common/drive.py), s; absent: it did not.
+    #: A tripped run is never stable: the safety net caught what the control let happen.
+    trips: dict = dataclasses.field(default_factory=dict)
 
     @property
     def worst(self) -> Episode | None:
@@ -215,6 +218,9 @@ class Verdict:
         for side, (frac, longest) in self.saturation.items():
             if longest >= SAT_LONG_S or frac >= SAT_TOTAL_FRACTION:
                 out.append(f"{side} actuator saturated {100 * frac:.2f} % of the run, longest {1e3 * longest:.1f} ms")
+        for side, t_s in self.trips.items():
+            out.append(f"the {side}'s drive tripped at {t_s:.4f} s (overspeed or travel limit: it braked from "
+                       f"then on)")
         r = self.release
         if not r["settled"]:
             out.append(f"after the operator let go at {r['release_s']:g} s the devices did not settle within "
@@ -249,6 +255,8 @@ class Verdict:
             "saturation_fraction_slave": self.saturation["slave"][0],
             "saturation_longest_slave_s": self.saturation["slave"][1],
             "saturated_long": bool(self.saturated_long),
+            "drive_tripped": bool(self.trips),
+            "drive_trip_s": min(self.trips.values()) if self.trips else -1.0,
         }
         m.update(self.energy)
         for name in ("approach", "retract"):
@@ -266,6 +274,7 @@ class Verdict:
                  "oscillation_contact_fraction": "1", "oscillation_growth_per_cycle": "1",
                  "saturation_fraction_master": "1", "saturation_longest_master_s": "s",
                  "saturation_fraction_slave": "1", "saturation_longest_slave_s": "s", "saturated_long": "bool",
+                 "drive_tripped": "bool", "drive_trip_s": "s (-1: none)",
                  "drag_approach": "N·m", "drag_retract": "N·m", "approach_start_s": "s", "approach_end_s": "s",
                  "retract_start_s": "s", "retract_end_s": "s",
                  "felt_stiffness": "N·m/rad", "felt_stiffness_ratio": "1", "felt_force_ratio_hold": "1"}
@@ -587,8 +596,13 @@ def judge(sc, rec: dict[str, np.ndarray]) -> Verdict:
             release["settled"] = bool(release["settle_s"] <= RELEASE_SETTLE_S + 0.5 * dt)
     xu, fu = ("m", "N") if pea else ("rad", "N·m")
     units = {"x_m": "rad", "x_s": xu, "f_m": "N·m", "f_s": fu}
-    stable = bool(bounded and hold_ok and not osc and not sat_long and release["settled"])
-    return Verdict(stable=stable, bounded=bounded, hold_ok=hold_ok, contact_reentries_in_hold=reentries,
+    trips = {}
+    for side, key in (("master", "trip_m"), ("slave", "trip_s")):
+        tr = np.asarray(rec.get(key, ()), dtype=float)
+        if tr.size and np.any(tr > 0.5):
+            trips[side] = float(t[int(np.argmax(tr > 0.5))])
+    stable = bool(bounded and hold_ok and not osc and not sat_long and release["settled"] and not trips)
+    return Verdict(stable=stable, trips=trips, bounded=bounded, hold_ok=hold_ok, contact_reentries_in_hold=reentries,
                    hold_ptp_ok=ptp_ok, saturated_long=sat_long, oscillations=osc, settling=settling,
                    saturation=sat, energy=energy, windows=windows, drag=drag, felt=felt, thresholds=th,
                    units=units, release=release)

@@ -450,6 +450,10 @@ def run_faults(summary: dict, dt_s: float) -> list[str]:
     if summary.get("interrupted_by"):
         out.append(f"interrupted by {summary['interrupted_by']} at tick {summary.get('end_tick')} of "
                    f"{summary.get('ticks_planned')}")
+    trip = (summary.get("drive") or {}).get("tripped")
+    if trip:
+        from common.drive import trip_message
+        out.append(trip_message(trip))
     hs = summary.get("handshake") or {}
     if hs.get("conflict_count"):
         out.append(f"another peer of the same role announced itself {hs['conflict_count']} times (ignored)")

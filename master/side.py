@@ -24,8 +24,8 @@ import math
 import numpy as np
 
 from common.bilateral import MasterForceLaw, PeerSample, SideArrays, TaskLaw, master_force_step, task_step
-from common.drive import (DR_P_SIZE, DR_S_SIZE, DR_U_CMD, Drive, drive_acted_k, drive_brake, drive_resume,
-                          drive_stale, restart_law_k)
+from common.drive import (DR_P_SIZE, DR_S_SIZE, DR_U_CMD, Drive, drive_acted_k, drive_brake, drive_guard,
+                          drive_resume, drive_stale, drive_trip_output, restart_law_k)
 from common.environment import evaluate, pack_trajectory, trajectory_eval
 from common.jit import kernel
 from common.observers import FO_P_SIZE, FO_S_SIZE, ForceObserver, ObserverState, force_observer_step
@@ -98,6 +98,8 @@ def master_step_kernel(P, S, tick, peer_position, peer_force, peer_age_ticks, ha
     x_meas = encoder_count_read(P[MP_ENC_RES], P[MP_ENC_PHASE], plant_s[S_X])
     f_hat = force_observer_step(obs_p, obs_s, x_meas, S[MS_U])
     v_meas = master_velocity(P, S, x_meas)
+    od = int(P[MP_O_DRIVE])
+    tripped = drive_guard(P[od:od + DR_P_SIZE], drive_s, x_meas, tick)
     # update: ticks since the law's last step, and the input it resumes from (its own unless restarted: after
     # the overload safe state, or when the drive's watchdog acted on the ticks the loop missed)
     if drive_acted_k(P, int(P[MP_O_DRIVE]), drive_s) and S[MS_RESTART] == 0.0:
@@ -122,6 +124,8 @@ def master_step_kernel(P, S, tick, peer_position, peer_force, peer_age_ticks, ha
     # write: the current to the plant, which moves against the operator's hand
     xh, vh = trajectory_eval(hand, t)
     drive_s[DR_U_CMD] = u
+    if tripped:     # the drive's overspeed trip latched: it brakes whatever the law commands
+        u = drive_trip_output(P[od:od + DR_P_SIZE], plant_s[S_V])
     S[MS_U] = plant_step(plant_p, plant_s, u, 0.0, xh, vh, 0.0, 0.0, 0.0, 0.0)
     S[MS_F_HAT], S[MS_X_MEAS] = f_hat, x_meas
     S[MS_SEQ] += 1.0
@@ -143,10 +147,13 @@ def master_hold_kernel(P, S, tick, brake):
     S[MS_X_MEAS] = x_meas
     master_velocity(P, S, x_meas)
     S[MS_F_HAT] = force_observer_step(P[o:o + FO_P_SIZE], S[so:so + FO_S_SIZE], x_meas, S[MS_U])
+    tripped = drive_guard(drive_p, drive_s, x_meas, tick)
     if brake:
         u = drive_brake(drive_p, drive_s, plant_s[S_V])
     else:
         u = drive_stale(drive_p, drive_s, plant_s[S_V])
+    if tripped:
+        u = drive_trip_output(drive_p, plant_s[S_V])
     xh, vh = trajectory_eval(hand, tick * P[MP_DT])
     S[MS_U] = plant_step(plant_p, plant_s, u, 0.0, xh, vh, 0.0, 0.0, 0.0, 0.0)
 

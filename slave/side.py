@@ -56,8 +56,8 @@ import numpy as np
 
 from common.bilateral import (PeerSample, SideArrays, SlaveHybridLaw, SlavePositionLaw, TaskLaw, slave_hybrid_step,
                               slave_position_step, task_step)
-from common.drive import (DR_CEIL, DR_CEIL_ON, DR_EMF, DR_P_SIZE, DR_S_SIZE, DR_U_CMD, Drive, drive_acted_k, drive_brake, drive_resume,
-                          drive_stale, restart_law_k)
+from common.drive import (DR_CEIL, DR_CEIL_ON, DR_EMF, DR_P_SIZE, DR_S_SIZE, DR_U_CMD, Drive, drive_acted_k,
+                          drive_brake, drive_guard, drive_resume, drive_stale, drive_trip_output, restart_law_k)
 from common.environment import evaluate, pack_trajectory, trajectory_eval
 from common.jit import kernel
 from common.observers import (FO_P_SIZE, FO_S_SIZE, SO_P_SIZE, SO_S_SIZE, ForceObserver, ObserverState,
@@ -199,6 +199,7 @@ def slave_step_kernel(P, S, tick, peer_position, peer_force, peer_age_ticks, has
     arch = int(P[SP_ARCH])
     pea = P[SP_PEA] != 0.0
     t = tick * P[SP_DT]
+    tripped = False
     o, so = int(P[SP_O_WALL]), int(P[SP_OS_DRIVE])
     wall = P[o:o + int(P[SP_O_WALL_N])]
     drive_s = S[so:so + DR_S_SIZE]
@@ -226,6 +227,8 @@ def slave_step_kernel(P, S, tick, peer_position, peer_force, peer_age_ticks, has
         v_cap, r_dot, has_v, v_hat = math.inf, 0.0, False, 0.0
     else:
         x_meas, f_hat = _sense_re40(P, S)
+        od = int(P[SP_O_DRIVE])
+        tripped = drive_guard(P[od:od + DR_P_SIZE], drive_s, x_meas, tick)
         if drive_acted_k(P, int(P[SP_O_DRIVE]), drive_s) and S[SS_RESTART] == 0.0:
             slave_restart_law_k(P, S)     # the drive's watchdog acted while the loop was away
         has_v, v_hat = S[SS_HAS_V_HAT] != 0.0, S[SS_V_HAT]
@@ -269,6 +272,8 @@ def slave_step_kernel(P, S, tick, peer_position, peer_force, peer_age_ticks, has
         od = int(P[SP_O_DRIVE])
         drive_s[DR_CEIL] = (law_p[1] / P[od + DR_EMF]
                             if arch == 1 and mode != MODE_POSITION and P[od + DR_CEIL_ON] != 0.0 else 0.0)
+        if tripped:     # the drive's overspeed / travel trip latched: it brakes whatever the law commands
+            u = drive_trip_output(P[od:od + DR_P_SIZE], S[int(P[SP_OS_PLANT]) + S_V])
         S[SS_U] = _apply(P, S, u, xw, vw)
         S[SS_U_IN] = S[SS_U]
     S[SS_F_HAT], S[SS_X_MEAS] = f_hat, x_meas
@@ -281,13 +286,17 @@ def slave_hold_kernel(P, S, tick, brake):
     """A missed tick (:meth:`SlaveSide.hold_step`): the RE-40's sensors keep sampling, the drive holds, brakes
     or coasts, the plant moves on."""
     pea = P[SP_PEA] != 0.0
+    o, so = int(P[SP_O_DRIVE]), int(P[SP_OS_DRIVE])
+    drive_p, drive_s = P[o:o + DR_P_SIZE], S[so:so + DR_S_SIZE]
+    tripped = False
     if not pea:
         x_meas, f_hat = _sense_re40(P, S)
         S[SS_X_MEAS], S[SS_F_HAT] = x_meas, f_hat
-    o, so = int(P[SP_O_DRIVE]), int(P[SP_OS_DRIVE])
-    drive_p, drive_s = P[o:o + DR_P_SIZE], S[so:so + DR_S_SIZE]
+        tripped = drive_guard(drive_p, drive_s, x_meas, tick)
     v = S[int(P[SP_OS_PLANT]) + S_V]
     u = drive_brake(drive_p, drive_s, v) if brake else drive_stale(drive_p, drive_s, v)
+    if tripped:
+        u = drive_trip_output(drive_p, v)
     o = int(P[SP_O_WALL])
     xw, vw = trajectory_eval(P[o:o + int(P[SP_O_WALL_N])], tick * P[SP_DT])
     S[SS_U] = _apply(P, S, u, xw, vw)
@@ -404,7 +413,7 @@ class SlaveSide:
         # the drive (common/drive.py): its command watchdog, and the law's elapsed ticks between steps
         self.drive = Drive(p.drive, dt_s, None if self.pea else p.plant.torque_constant_nm_per_a,
                            p.plant.current_limit_a if not self.pea else max(map(abs, p.law_plant()[2:])),
-                           S=arr.state("drive"))
+                           S=arr.state("drive"), workspace=(p.workspace_min_rad, p.workspace_max_rad))
         wall = pack_trajectory(p.wall.position)
         header.update({SP_REF_LIMITED: float(self.ref_limited), SP_REF_LO: lo, SP_REF_HI: hi,
                        SP_REF_STEP: self.ref_step, SP_REF_DSTEP: self.ref_dstep,

@@ -22,6 +22,8 @@ from experiments import golden
 #: core's wall-crossing split step (its own exp(A tau), common/plants.py expm_small, within ~1.6e-15 of scipy's)
 #: moved small forces by <= 2.6e-11 relative against the traces of the Python core. Against those traces, that
 #: commit changed arch_c only (the other seven stayed within 1e-9, measured before re-recording).
+#: Re-recorded once more when the records gained the drive trips' ``trip_m`` / ``trip_s`` (all zero in every
+#: case): every signal stored before was checked bit-identical to the new run first.
 REL_TOL_CASES: dict[str, str] = {}
 
 

@@ -10,14 +10,14 @@ import numpy as np
 import pytest
 
 from experiments import golden
-from experiments.fused import KEYS, run_nodes_fused
+from experiments.fused import RECORDED_KEYS, run_nodes_fused
 from experiments.lockstep import run_nodes
 from link.model import LinkParams
 from link.scenario import Fault
 
 
 def _assert_same(ref: dict, got: dict) -> None:
-    assert list(got) == list(ref) == list(KEYS)
+    assert list(got) == list(ref) == list(RECORDED_KEYS)
     for k in ref:
         a, b = ref[k], got[k]
         assert a.shape == b.shape and a.dtype == b.dtype, k

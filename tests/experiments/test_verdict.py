@@ -192,9 +192,17 @@ def test_long_saturation_fails_the_verdict():
 # ---- lockstep runs
 
 
-def scenario(arch, delay_ms=0.0, hand=None, **kw):
+def scenario(arch, delay_ms=0.0, hand=None, trips=False, **kw):
+    """The lockstep scenario of these tests. The drives' overspeed and travel trips (common/drive.py) are off
+    unless ``trips``: these runs study what the laws themselves do (oscillations, limit cycles, a master let go),
+    which a trip would cut short by braking the device (its own tests: tests/link/test_drive_trip.py; with it on,
+    see test_a_master_let_go_in_contact_trips_its_drive)."""
     sc = BilateralScenario(arch=arch, to_slave=LinkParams(delay_ms=delay_ms), to_master=LinkParams(delay_ms=delay_ms),
                            **kw)
+    if not trips:
+        sc = dataclasses.replace(sc, master=dataclasses.replace(sc.master, drive=dataclasses.replace(
+            sc.master.drive, trip_speed_rad_s=None)), slave=dataclasses.replace(sc.slave, drive=dataclasses.replace(
+                sc.slave.drive, trip_speed_rad_s=None, trip_overtravel_rad=None)))
     if hand is not None:
         k, b = hand
         h = dataclasses.replace(sc.master.hand, stiffness=k, damping=b)
@@ -354,6 +362,19 @@ def test_letting_go_in_contact_settles_within_a_second(arch):
     sc = _released(scenario(arch), 5.0)
     v = vd.judge(sc, run(sc))
     assert v.release["settled"], v.reasons()
+
+
+@pytest.mark.parametrize("arch", ["a", "b"])
+def test_a_master_let_go_in_contact_trips_its_drive(arch):
+    """The same release in the hold with the trips on (the default): the master, pushed back by the rendered
+    wall force, passes its 100 rad/s overspeed trip and its drive brakes it; the verdict names the trip and
+    calls the run unstable (the control did not keep it in hand, the safety net did)."""
+    sc = _released(scenario(arch, trips=True), 5.0)
+    rec = run(sc)
+    v = vd.judge(sc, rec)
+    assert "master" in v.trips and 5.0 < v.trips["master"] < 6.0, v.trips
+    assert not v.stable and any("master's drive tripped" in r for r in v.reasons())
+    assert np.max(np.abs(rec["x_m"])) < 30.0
 
 
 def test_letting_go_in_free_space_settles_in_the_task_based_architecture():

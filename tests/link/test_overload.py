@@ -33,7 +33,9 @@ sys.path.insert(0, str(Path(__file__).parent))   # proc_helpers
 
 LIMIT = 0.03
 UNSAFE = ["slave.drive.on_timeout=hold", "master.drive.on_timeout=hold", "node.overload_enter_fraction=1.0",
-          "node.overload_max_gap_ms=100000", "node.overload_max_timeouts=1000000"]
+          "node.overload_max_gap_ms=100000", "node.overload_max_timeouts=1000000",
+          "slave.drive.trip_speed_rad_s=none", "master.drive.trip_speed_rad_s=none",
+          "slave.drive.trip_overtravel_rad=none"]
 
 
 def demo(duration_s: float, *sets: str) -> BilateralScenario:
