@@ -1158,6 +1158,9 @@ def why_not_stable(r: dict, units: dict) -> str:
                              1e3 * (r.get("saturation_longest_master_s") or 0),
                              100 * (r.get("saturation_fraction_slave") or 0),
                              1e3 * (r.get("saturation_longest_slave_s") or 0)))
+    if r.get("drive_tripped"):
+        parts.append(f"a drive tripped at {r.get('drive_trip_s', 0):.4f} s (overspeed or travel limit; it braked "
+                     f"from then on)")
     return "; ".join(parts)
 
 

@@ -52,9 +52,19 @@ def merged_records(master_dir: Path, slave_dir: Path, dt_s: float = 1e-4, n_tick
         return None
     im = np.searchsorted(m["tick"], ticks)
     is_ = np.searchsorted(s["tick"], ticks)
-    return {"t": ticks * dt_s, "x_m": m["position/true"][im], "x_s": s["position/true"][is_],
-            "f_m": m["force/true"][im], "f_s": s["force/true"][is_], "u_m": m["control/u"][im],
-            "u_s": s["control/u"][is_], "mode": s["control/mode"][is_]}
+    rec = {"t": ticks * dt_s, "x_m": m["position/true"][im], "x_s": s["position/true"][is_],
+           "f_m": m["force/true"][im], "f_s": s["force/true"][is_], "u_m": m["control/u"][im],
+           "u_s": s["control/u"][is_], "mode": s["control/mode"][is_]}
+    # the drives' trips (summary.json drive.tripped), per tick as the lockstep records have them
+    for key, folder in (("trip_m", master_dir), ("trip_s", slave_dir)):
+        try:
+            trip = (json.loads((Path(folder) / "summary.json").read_text(encoding="utf-8")).get("drive")
+                    or {}).get("tripped")
+        except (OSError, ValueError, AttributeError):
+            trip = None
+        rec[key] = ((ticks >= int(trip["tick"])).astype(float) if isinstance(trip, dict) and "tick" in trip
+                    else np.zeros(ticks.size))
+    return rec
 
 
 def safety_faults(sc, rec: dict, metrics: dict) -> list[str]:

@@ -122,6 +122,26 @@ def test_check_exits_1_for_a_safety_violation(pair, tmp_path):
     assert code == 1 and "FAULT slave: safety: the slave's contact force peaked" in out
 
 
+def test_a_tripped_drive_makes_the_run_unstable_and_says_why(pair, tmp_path):
+    """A slave whose drive tripped (summary.json drive.tripped, as the process writes it) is never a stable run,
+    however its signals look: the records gain the trip from its tick on, and the table says why."""
+    base, want = pair
+    assert want["stable"] is True
+    tripped = tmp_path / "tripped"
+    tripped.mkdir()
+    for name in ("records.npz", "scenario.toml"):
+        (tripped / name).write_bytes((base / "s" / name).read_bytes())
+    summ = json.loads((base / "s" / "summary.json").read_text())
+    trip = {"reason": "overspeed", "tick": 30234, "t_s": 3.0234, "value": 31.2, "limit": 30.0, "unit": "rad/s"}
+    (tripped / "summary.json").write_text(json.dumps(dict(summ, drive={"tripped": trip})))
+    code, out, err = _cli(["metrics", str(base / "m"), str(tripped), "--json"])
+    assert code == 0, err
+    got = json.loads(out)["metrics"]
+    assert got["stable"] is False and got["drive_tripped"] is True and got["drive_trip_s"] == pytest.approx(3.0234)
+    code, out, _ = _cli(["metrics", str(base / "m"), str(tripped)])
+    assert "a drive tripped at 3.0234 s" in out
+
+
 def test_a_real_demo_folder_gives_the_demos_own_metrics(tmp_path):
     out = tmp_path / "run"
     p = subprocess.run([sys.executable, "-m", "teleop.cli", "demo", "--out", str(out), "--duration-s", "4",
