@@ -49,10 +49,10 @@ clean:
 ## base, BASE=local builds on a Debian base made here with debootstrap; RELAY=1 runs master -> link -> slave),
 ## runs it, checks it like `make demo`, prints the run folder and tears everything down (docs/compose.md)
 .PHONY: test-browser
-## make test-browser: the live web viewer looked at in headless Chromium (needs Debian's chromium and
+## make test-browser: the live web viewer looked at, and the operator page driven, in headless Chromium (needs Debian's chromium and
 ## chromium-driver; 1-2 minutes on 2 cores: not part of make test)
 test-browser: $(STAMP)
-	TELEOP_BROWSER_TEST=1 $(BIN)/python -m pytest -q tests/teleop/test_web_view.py
+	TELEOP_BROWSER_TEST=1 $(BIN)/python -m pytest -q tests/teleop/test_web_view.py tests/teleop/test_operator_browser.py
 
 .PHONY: compose-demo test-compose
 ## make test-compose: the compose tests including the demo on a real Docker engine (started here if installed;

@@ -105,7 +105,56 @@ def build_parser(role: str) -> argparse.ArgumentParser:
     p.add_argument("--placement", choices=("inline", "relay"), default=None,
                    help="inline: this node applies the scenario's link impairment to what it receives "
                         "(default); relay: a teleop-link process does")
+    if role == "master":
+        p.add_argument("--operator-http", metavar="HOST:PORT", default=None,
+                       help="a person at the controls: serve a page (http://HOST:PORT/) whose slider moves the "
+                            "operator's hand, with the felt and the slave's contact force drawn live "
+                            "(teleop/operator.py). The hand's scripted intent is replaced by a constant one "
+                            "the page moves, starting where the script starts. Serve on 127.0.0.1 and reach it "
+                            "from elsewhere with ssh -L PORT:127.0.0.1:PORT. Default: off")
+        p.add_argument("--operator-speed-rad-s", type=float, default=None, metavar="RAD_S",
+                       help="with --operator-http: the fastest the hand follows the slider (default 1)")
     return p
+
+
+def _operator_setup(sc, args):
+    """``--operator-http``: the scenario with a constant hand intent at the script's start, and the (not yet
+    started) :class:`teleop.operator.OperatorServer` bound to its port; (sc, None) without the flag."""
+    spec = getattr(args, "operator_http", None)
+    speed = getattr(args, "operator_speed_rad_s", None)
+    if spec is None:
+        if speed is not None:
+            raise ConfigError("--operator-speed-rad-s: needs --operator-http")
+        return sc, None
+    from common.environment import constant, evaluate
+    from teleop.operator import DEFAULT_SPEED_RAD_S, LiveOperator, OperatorServer, parse_host_port
+    host, port = parse_host_port(spec)
+    hand = sc.master.hand
+    x0 = float(evaluate(hand.intent, 0.0)[0])
+    sc = dataclasses.replace(sc, master=dataclasses.replace(sc.master, hand=dataclasses.replace(
+        hand, intent=constant(x0), release_s=None)))
+    lo, hi, _ = sc.slave.reference_limits()
+    alpha = sc.alpha or 1.0
+    lo, hi = sorted((lo / alpha, hi / alpha))
+    if not (math.isfinite(lo) and math.isfinite(hi)):      # no slave workspace: a range around the start
+        lo, hi = x0 - 1.0, x0 + 2.0
+    wall = float(evaluate(sc.slave.wall.position, 0.0)[0]) / alpha if sc.slave.wall.enabled else None
+    limit = sc.slave.force_limit if sc.arch == "b" else None
+
+    class _Deferred:      # the side exists later: the operator binds to it in _operator_bind
+        hand_anchor = x0
+
+        def set_hand_anchor(self, x):
+            pass
+    op = LiveOperator(_Deferred(), lo, hi, DEFAULT_SPEED_RAD_S if speed is None else speed, force_limit=limit,
+                      wall=wall)
+    return sc, OperatorServer(op, host, port)
+
+
+def _operator_bind(srv, side, dt) -> None:
+    op = srv.operator
+    op.side = side
+    side.set_hand_anchor(op.anchor)
 
 
 def _rerun_mode(spec: str, out: Path, role: str) -> tuple[str, str, str]:
@@ -207,6 +256,7 @@ def _run(role, build_side, scenario_cls, args) -> int:
         raise ConfigError(f"--wait-peer-s: must be a positive number of seconds, got {args.wait_peer_s!r}")
     for ep in listen:
         check_listen_endpoint(ep)
+    sc, operator = _operator_setup(sc, args) if role == "master" else (sc, None)   # binds its port
     # every input is checked: only now is anything created
     out.mkdir(parents=True, exist_ok=True)
     for w in warnings:
@@ -214,6 +264,8 @@ def _run(role, build_side, scenario_cls, args) -> int:
     side = build_side(sc)
     _warm_process_paths(side)
     dt = sc.dt_s
+    if operator is not None:
+        _operator_bind(operator, side, dt)
     rec_id = args.recording_id or f"teleop-{args.session}"
     # the telemetry child (tick log always, Rerun unless off) must start before the real-time setup (it would
     # inherit SCHED_FIFO)
@@ -267,6 +319,11 @@ def _run(role, build_side, scenario_cls, args) -> int:
     estop = open_side_estop(args.session, role, transport._session, msg_key)
     for w in estop.warnings:
         print(f"teleop-{role}: warning: {w}", file=sys.stderr)
+    if operator is not None:      # its threads start before the loop's real-time setup: normal priority
+        operator.start()
+        print(f"teleop-{role}: operator page: {operator.url} (a slider for the hand, range "
+              f"{operator.operator.lo:g}..{operator.operator.hi:g} rad, at most {operator.operator.speed:g} rad/s)",
+              flush=True)
     if not args.no_realtime:
         for w in realtime_setup(priority=LOOP_PRIORITY, cpu=plan.loop):
             print(f"teleop-{role}: warning: {w}", file=sys.stderr)
@@ -274,6 +331,8 @@ def _run(role, build_side, scenario_cls, args) -> int:
     node = Node(role, side, node_params, transport, dt, link_in=link_in,
                 seed=(2 * sc.seed + (1 if role == "master" else 0)), key=msg_key, estop=estop)
     hs.epoch = node.epoch
+    if operator is not None:
+        operator.operator.peer = lambda: (node.used[0], node.used[1], node.safe)
     start_at = args.start_at
     if start_at is None:
         # agree on tick 0 with the peer (link/handshake.py), however late either process came up
@@ -325,6 +384,9 @@ def _run(role, build_side, scenario_cls, args) -> int:
                               mode, 1.0 if nd.safe else 0.0, age * dt * 1e3, state["late_us"], state["held"]))
 
     node.recorder = record
+    if operator is not None:      # the page's clock: ticks since the shared start (nothing on the loop's path)
+        operator.operator.tick = lambda: (max(0, int((time.monotonic() - start_at) / dt)) if start_at is not None
+                                          else 0)
     t_start = time.monotonic()
     if start_ns is not None and not stop.is_set():
         # the clock's first deadline is the first grid point after now: from half a period before tick 0's
@@ -362,6 +424,8 @@ def _run(role, build_side, scenario_cls, args) -> int:
             k += 1
             clock.wait()
     finally:
+        if operator is not None:
+            operator.close()
         tstats = telemetry.close()
         cstats = clock.stats()
         summary = node.summary()
@@ -383,6 +447,10 @@ def _run(role, build_side, scenario_cls, args) -> int:
         summary["start"] = {"tick0_monotonic_s": start_at, "first_tick": first_tick,
                             "late_start_ms": first_tick * dt * 1e3}
         summary["interrupted_by"] = interrupted[0] if interrupted else None
+        if operator is not None:
+            op = operator.operator
+            summary["operator"] = {"url": operator.url, "targets_set": op.targets_set, "range_rad": [op.lo, op.hi],
+                                   "speed_rad_s": op.speed, "last_target_rad": op.target}
         summary["faults"] = run_faults(summary, dt)
         if recs:
             np.savez(out / "records.npz", **recs)

@@ -26,7 +26,8 @@ import numpy as np
 from common.bilateral import MasterForceLaw, PeerSample, SideArrays, TaskLaw, master_force_step, task_step
 from common.drive import (DR_P_SIZE, DR_S_SIZE, DR_U_CMD, Drive, drive_acted_k, drive_brake, drive_guard,
                           drive_resume, drive_stale, drive_trip_output, restart_law_k)
-from common.environment import evaluate, pack_trajectory, trajectory_eval
+from common.environment import K_CONSTANT, TR_KIND, TR_OFFSET, pack_trajectory, trajectory_eval
+from common.params import ConfigError
 from common.jit import kernel
 from common.observers import FO_P_SIZE, FO_S_SIZE, ForceObserver, ObserverState, force_observer_step
 from common.plants import P_SIZE, S_SIZE, S_V, S_X, PlantState, dc_motor, plant_step
@@ -207,9 +208,30 @@ class MasterSide:
             MP_O_LAW: arr.param(self.law.P),      # last: the law's block runs to the end of P
             MP_OS_PLANT: arr.s_offset("plant"), MP_OS_OBS: arr.s_offset("obs"), MP_OS_LAW: arr.s_offset("law"),
             MP_OS_LAW_N: law_size, MP_OS_DRIVE: arr.s_offset("drive")})
+        # the hand's packed intent inside P: what the step reads each tick, and what a live operator writes
+        # (set_hand_anchor); hand_force_on_device reads it too, so the recorded force is the one the plant felt
+        o = int(self.P[MP_O_HAND])
+        self._hand = self.P[o:o + hand.size]
         # compile (cold cache) or load the step kernels now, on a copy of the state, never inside a loop
         master_step_kernel(self.P, self.S.copy(), 0, 0.0, 0.0, 0, False)
         master_hold_kernel(self.P, self.S.copy(), 0, False)
+
+    @property
+    def hand_anchor(self) -> float:
+        """Where the hand holds the master now (a constant intent's value: the live operator's anchor)."""
+        return float(self._hand[TR_OFFSET])
+
+    def set_hand_anchor(self, x: float) -> None:
+        """Move the hand's anchor (rad) for a person at the controls (:mod:`teleop.operator`): the next tick's
+        hand force pulls the device toward it. Only for a constant intent (``master.hand.intent.kind =
+        "constant"``): a scripted waveform is not overridden."""
+        if int(self._hand[TR_KIND]) != K_CONSTANT:
+            raise ConfigError("a live operator needs master.hand.intent.kind = \"constant\" (the anchor it moves); "
+                              f"this scenario's intent is {self.p.hand.intent.kind!r}")
+        x = float(x)
+        if not math.isfinite(x):
+            raise ConfigError(f"hand anchor: must be a finite number of rad, got {x!r}")
+        self._hand[TR_OFFSET] = x
 
     u = _view(MS_U)            # the current the motor got last tick
     f_hat = _view(MS_F_HAT)
@@ -221,7 +243,7 @@ class MasterSide:
         h = self.p.hand
         if h.release_s is not None and t >= h.release_s:
             return 0.0
-        xh, vh = evaluate(h.intent, t)
+        xh, vh = trajectory_eval(self._hand, float(t))
         return h.stiffness * (xh - self.state.x) + h.damping * (vh - self.state.v)
 
     def true_force(self, t: float) -> float:
@@ -235,7 +257,7 @@ class MasterSide:
         away from the hand: the first ticks would then render the hand's spring as a large force and command
         the slave from 0. A real master device is wherever the operator's hand has it, so the simulation
         starts there, with the encoder and observer seeded at that position (no derivative kick)."""
-        xh, vh = evaluate(self.p.hand.intent, tick * self.dt)
+        xh, vh = trajectory_eval(self._hand, tick * self.dt)
         self.state.x, self.state.v = float(xh), float(vh)
         self.x_meas = self.encoder.read(self.state.x)
         self.S[MS_X_PREV], self.S[MS_V] = self.x_meas, 0.0

@@ -265,7 +265,7 @@ def _add_scenario(sub: argparse._SubParsersAction) -> None:
 def _cmd_demo(args: argparse.Namespace) -> int:
     from teleop.demo import run_demo
     return run_demo(out=args.out, scenario=args.scenario, overrides=args.overrides, duration_s=args.duration_s,
-                    rerun=args.rerun, secure=args.secure)
+                    rerun=args.rerun, secure=args.secure, operator=args.operator, operator_port=args.operator_port)
 
 
 def _add_demo(sub: argparse._SubParsersAction) -> None:
@@ -295,6 +295,13 @@ def _add_demo(sub: argparse._SubParsersAction) -> None:
                    help="run both processes with the secure profile made by 'teleop pki init DIR' (mutual TLS, "
                         "access control by certificate name, signed messages; see docs/security.md). "
                         "Default: off")
+    p.add_argument("--operator", default="script", metavar="script|web",
+                   help="script: the scenario's scripted hand; web: a person at the controls, through a local "
+                        "page (printed; a slider moves the operator's hand, the felt and the slave's contact "
+                        "force drawn live) and the [ ] keys in this terminal; the run then lasts 300 s unless "
+                        "--duration-s says otherwise (Ctrl-C ends it). Default: script")
+    p.add_argument("--operator-port", type=int, default=None, metavar="PORT",
+                   help="with --operator web: the page's port on 127.0.0.1. Default: 8090")
     p.set_defaults(func=_cmd_demo)
 
 

@@ -116,9 +116,24 @@ class WebViewer:
                 self.proc.wait()
 
 
+#: the live operator's page (teleop demo --operator web): its default port, and the run time when none is given
+OPERATOR_PORT = 8090
+OPERATOR_DURATION_S = 300.0
+#: the demo's keys for the live operator: nudge the hand's target by this much (rad)
+OPERATOR_NUDGE_RAD = 0.05
+
+
+def _post_nudge(url: str, dx: float) -> None:
+    import urllib.request
+    req = urllib.request.Request(url + "target", data=json.dumps({"dx_rad": dx}).encode(), method="POST",
+                                 headers={"Content-Type": "application/json"})
+    with urllib.request.urlopen(req, timeout=2.0) as r:
+        r.read()
+
+
 def run_demo(out: Path | None = None, scenario: str | None = None, overrides=(), duration_s: float | None = None,
              rerun: str | None = None, extra_args=(), timeout_s: float | None = None, quiet: bool = False,
-             secure: str | None = None) -> int:
+             secure: str | None = None, operator: str = "script", operator_port: int | None = None) -> int:
     """Run the demo; ``timeout_s`` (default: the run's duration + the sides' 60 s wait for each other + 60 s
     for start-up and shutdown on a loaded machine) is when the sides are stopped if they are still running."""
     if secure:      # the secure profile (docs/security.md): check it for both roles before starting anything
@@ -135,6 +150,28 @@ def run_demo(out: Path | None = None, scenario: str | None = None, overrides=(),
         raise ConfigError(f"--duration-s: must be a positive number of seconds, got {duration_s!r}")
     if rerun is not None and rerun not in ("spawn", "save", "off", "serve"):
         raise ConfigError(f"--rerun: expected spawn, serve, save or off, got {rerun!r}")
+    if operator not in ("script", "web"):
+        raise ConfigError(f"--operator: expected script or web, got {operator!r}")
+    master_args: list[str] = []
+    operator_url = None
+    if operator == "web":
+        port = OPERATOR_PORT if operator_port is None else int(operator_port)
+        if not 0 < port < 65536:
+            raise ConfigError(f"--operator-port: {port} is outside 1..65535")
+        import socket
+        with socket.socket() as probe:      # taken: one clear error now, not a master that exits later
+            probe.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+            try:
+                probe.bind(("127.0.0.1", port))
+            except OSError as e:
+                raise ConfigError(f"--operator-port {port}: 127.0.0.1:{port} is taken ({e.strerror or e}); give "
+                                  f"another with --operator-port") from None
+        master_args = ["--operator-http", f"127.0.0.1:{port}"]
+        operator_url = f"http://127.0.0.1:{port}/"
+        if duration_s is None:
+            duration_s = OPERATOR_DURATION_S
+    elif operator_port is not None:
+        raise ConfigError("--operator-port: needs --operator web")
     if timeout_s is None:     # a fixed 150 s cut every run longer than about 90 s short (found by the campaign)
         timeout_s = (duration_s if duration_s is not None else sc.duration_s) + 60.0 + 60.0
     del sc
@@ -158,16 +195,21 @@ def run_demo(out: Path | None = None, scenario: str | None = None, overrides=(),
         print(f"demo: live view in a browser: {web.url}", flush=True)
         print(f"demo: (from another machine: ssh -L {web.web_port}:127.0.0.1:{web.web_port} -L "
               f"{web.grpc_port}:127.0.0.1:{web.grpc_port} THIS_HOST, then open the same URL)", flush=True)
+    if operator_url is not None and not quiet:
+        print(f"demo: a person at the controls: open {operator_url} (a slider moves the operator's hand; from "
+              f"another machine: ssh -L {operator_url.rsplit(':', 1)[1].strip('/')}:127.0.0.1:"
+              f"{operator_url.rsplit(':', 1)[1].strip('/')} THIS_HOST); in this terminal [ and ] nudge it by "
+              f"{OPERATOR_NUDGE_RAD * 1e3:.0f} mrad", flush=True)
     try:
         return _run_sides(out, duration_s, rerun, web, common, endpoint, session, secure, ready_at,
-                          timeout_s, quiet)
+                          timeout_s, quiet, master_args, operator_url)
     finally:
         if web is not None:
             web.stop()
 
 
 def _run_sides(out, duration_s, rerun, web, common, endpoint, session, secure, ready_at, timeout_s,
-               quiet) -> int:
+               quiet, master_args=(), operator_url=None) -> int:
     procs = {}
     logs = {}
     for role in ("slave", "master"):
@@ -175,7 +217,7 @@ def _run_sides(out, duration_s, rerun, web, common, endpoint, session, secure, r
         side_rerun = (f"save={out / role / (role + '.rrd')}" if rerun == "save" else
                       f"connect={web.grpc_url}" if web is not None else rerun)
         args = [sys.executable, "-m", role, *common, "--out", str(out / role), "--rerun", side_rerun]
-        args += ["--listen", endpoint] if role == "slave" else ["--connect", endpoint]
+        args += ["--listen", endpoint] if role == "slave" else ["--connect", endpoint, *master_args]
         logs[role] = open(out / role / "process.log", "w")
         procs[role] = subprocess.Popen(args, stdout=logs[role], stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL)
         if role == "slave":
@@ -190,7 +232,10 @@ def _run_sides(out, duration_s, rerun, web, common, endpoint, session, secure, r
         from link.estop import stop_command     # a shell builtin: no process to start on a loaded machine
         print(f"demo: instant stop from any open shell (no process start): {stop_command(session)}   (clear: "
               f"teleop estop --clear --session {session}{sec}, which removes that file)", flush=True)
-    keys = KeyControl.open(session, endpoint, secure, ready_at=ready_at, quiet=quiet)
+    extra = ({"[": lambda: _post_nudge(operator_url, -OPERATOR_NUDGE_RAD),
+              "]": lambda: _post_nudge(operator_url, OPERATOR_NUDGE_RAD)} if operator_url else None)
+    keys = KeyControl.open(session, endpoint, secure, ready_at=ready_at, quiet=quiet, extra_keys=extra,
+                           extra_help=", [ and ] to move the hand" if extra else "")
     interrupted: list = []
     try:
         rc = _wait(procs, timeout_s, keys.poll if keys is not None else time.sleep, interrupted)

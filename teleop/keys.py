@@ -30,8 +30,11 @@ class KeyControl:
 
     KEYS = {"e": "stop", "E": "stop", "c": "clear", "C": "clear"}
 
-    def __init__(self, send, stdin=None, quiet: bool = False, name: str = "demo", json_lines: bool = False):
+    def __init__(self, send, stdin=None, quiet: bool = False, name: str = "demo", json_lines: bool = False,
+                 extra_keys: dict | None = None):
         self._send = send
+        #: more keys (the live operator's nudges): key -> function run on a thread of its own at normal priority
+        self.extra_keys = dict(extra_keys or {})
         self._stdin = stdin
         self._saved = None
         self.quiet = quiet
@@ -51,7 +54,8 @@ class KeyControl:
     def open(cls, session: str, endpoint: str, secure: str | None = None, ready_at: float | None = None,
              stdin=None, quiet: bool = False, directory: str | None = None,
              zenoh_fallback: bool = True, name: str = "demo", json_lines: bool = False,
-             use_local: bool = True) -> "KeyControl | None":
+             use_local: bool = True, extra_keys: dict | None = None,
+             extra_help: str = "") -> "KeyControl | None":
         stdin = sys.stdin if stdin is None else stdin
         try:
             if not stdin.isatty():
@@ -100,12 +104,12 @@ class KeyControl:
                          zenoh_sender=holder.get("zenoh"), repeat_s=1.0,
                          wait_s=2.0, issued_s=issued, connect=(endpoint,))
 
-        kc = cls(send, stdin, quiet, name, json_lines)
+        kc = cls(send, stdin, quiet, name, json_lines, extra_keys)
         kc._closers.append(lambda: (t.join(timeout=5), holder.get("zenoh") and holder["zenoh"].close()))
         kc.single_keys()
         kc.start_reader()
         if not quiet:
-            print(f"{name}: press e for an emergency stop of both sides, c to clear it", flush=True)
+            print(f"{name}: press e for an emergency stop of both sides, c to clear it{extra_help}", flush=True)
         if kc.reader_warning:
             print(f"{name}: warning: {kc.reader_warning}", file=sys.stderr, flush=True)
         return kc
@@ -141,6 +145,21 @@ class KeyControl:
 
     def handle(self, ch: str) -> str | None:
         """One key: start sending its command (if it has one) and return the command's name."""
+        if ch in self.extra_keys:
+            fn = self.extra_keys[ch]
+
+            def run_extra():
+                from teleop.estop import lower_to_nice
+                lower_to_nice()               # never at the key reader's real-time priority
+                try:
+                    fn()
+                except Exception as e:        # a nudge that did not arrive is said, never fatal
+                    if not self.quiet:
+                        print(f"{self.name}: key {ch!r} failed: {e}", flush=True)
+            th = threading.Thread(target=run_extra, name="key-extra", daemon=True)
+            th.start()
+            self.threads.append(th)
+            return "extra"
         what = self.KEYS.get(ch)
         if what is None:
             return None

@@ -26,26 +26,11 @@ import numpy as np
 import pytest
 
 ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
-DRIVER = shutil.which("chromedriver")
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))   # browser.py
+from browser import headless_chrome, require_browser  # noqa: E402
 
 #: each side's loop-lateness series colour (common.runtime.recorder._PALETTE, channel 10 of 12 -> index 0)
 MASTER_RGB, SLAVE_RGB = (31, 119, 180), (255, 127, 14)
-
-
-def _browser():
-    if os.environ.get("TELEOP_BROWSER_TEST", "0") != "1":
-        pytest.skip("the browser test runs with `make test-browser` (TELEOP_BROWSER_TEST=1): 1-2 minutes here")
-    try:
-        from selenium import webdriver
-        from selenium.webdriver.chrome.options import Options
-        from selenium.webdriver.chrome.service import Service
-        from selenium.common.exceptions import TimeoutException  # noqa: F401
-    except ImportError:
-        pytest.skip("selenium is not installed (pip install -e '.[dev]')")
-    if not CHROMIUM or not DRIVER:
-        pytest.skip("no headless browser: apt-get install chromium chromium-driver")
-    return webdriver, Options, Service
 
 
 def _count(region: np.ndarray, rgb) -> int:
@@ -96,7 +81,7 @@ def test_the_screenshot_verdict_sees_a_missing_or_mixed_side():
 
 
 def test_served_demo_shows_both_sides_live_in_a_browser(tmp_path):
-    webdriver, Options, Service = _browser()
+    require_browser()
     from selenium.common.exceptions import TimeoutException
     env = dict(os.environ, CI="1", RERUN_ANALYTICS="0", XDG_CONFIG_HOME=str(tmp_path / "xdg"),
                XDG_DATA_HOME=str(tmp_path / "xdg"), XDG_CACHE_HOME=str(tmp_path / "xdg"))
@@ -120,14 +105,7 @@ def test_served_demo_shows_both_sides_live_in_a_browser(tmp_path):
     try:
         assert url, "the demo printed no web viewer URL:\n" + "".join(lines)
         assert "rerun%2Bhttp%3A%2F%2F127.0.0.1%3A" in url          # the viewer's own gRPC relay, on loopback
-        o = Options()
-        for a in ("--headless", "--no-sandbox", "--disable-background-networking", "--disable-component-update",
-                  "--disable-sync", "--no-first-run", "--enable-unsafe-swiftshader", "--window-size=1600,900",
-                  f"--user-data-dir={tmp_path / 'chrome'}", "--host-resolver-rules=MAP * ~NOTFOUND , EXCLUDE 127.0.0.1"):
-            o.add_argument(a)
-        o.binary_location = CHROMIUM
-        o.page_load_strategy = "none"          # look at the page while it loads, not after
-        driver = webdriver.Chrome(options=o, service=Service(DRIVER))
+        driver = headless_chrome(tmp_path / "chrome", page_load_strategy="none")   # look while it loads
         driver.get(url)
         shot = tmp_path / "live.png"
         problems = ["no screenshot taken"]
