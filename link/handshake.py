@@ -11,7 +11,8 @@ their own timelines. Now each side says hello on ``teleop/<session>/hello/<role>
    (exact for a symmetric link; the smallest-rtt sample of the last second is kept). No clock sync between
    hosts is assumed.
 2. **Tick 0.** The slave leads: once it has an offset sample it fixes tick 0 ``lead_s`` after now on its own
-   clock and announces it in every hello (``t0``). The master converts it into its own clock. A side that
+   clock and announces it in every hello (``t0``). The master converts it into its own clock, refining it with
+   the smallest round trip until tick 0 is ``REFINE_UNTIL_S`` away. A side that
    comes up while its peer runs (a restart, a late start) adopts the running side's tick 0 and starts at the
    current tick (:func:`first_tick`), so both count the same ticks.
 3. **Errors.** No peer within ``timeout_s``: :class:`HandshakeError` naming the session, the endpoints and (in
@@ -34,6 +35,12 @@ import msgpack
 HELLO_TAG = 4
 HELLO_SCHEMA = 1
 ROLES = ("master", "slave")
+
+
+#: a side converting its peer's tick 0 (the master) keeps refining it with the smallest round trip seen until
+#: tick 0 is this near (the slave announces it lead_s = 1 s ahead: about 14 more round trips at one hello per
+#: 50 ms); a tick 0 already past (joining a running peer) is taken at once
+REFINE_UNTIL_S = 0.3
 
 
 class HandshakeError(Exception):
@@ -95,6 +102,10 @@ class Handshake:
         self.peer_epoch: int | None = None
         self.offset: float | None = None        # peer clock - own clock (s)
         self.rtt: float | None = None
+        self.round_trips = 0                    # echoes of our hellos heard (offset samples)
+        self._best_at = -math.inf               # when the kept (smallest-rtt) sample arrived
+        self._adopted = False                   # t0 converted from the peer's (refined until wait returns it)
+        self._committed = False                 # wait() returned t0: it no longer moves
         self._last_peer: dict | None = None     # the last peer hello and when it arrived
         self._last_rx = -math.inf
         self._last_tx = -math.inf
@@ -118,9 +129,15 @@ class Handshake:
             echo = h["echo"]
             if echo is not None and echo[0] == self.epoch and echo[1] is not None:
                 rtt = now - echo[1] - echo[2]
-                if rtt >= 0.0 and (self.rtt is None or rtt <= self.rtt * 1.5 or now - self._last_rx > 1.0):
-                    self.rtt = rtt
-                    self.offset = h["t_tx"] + 0.5 * rtt - now
+                if rtt >= 0.0:
+                    self.round_trips += 1
+                    # the smallest round trip of the last second: its offset error is at most rtt / 2 (a first
+                    # exchange through a relay that is still starting took 40 ms, and the master, converting the
+                    # slave's tick 0 with it, started 20-24 ms off; tests/link/test_relay.py)
+                    if self.rtt is None or rtt <= self.rtt or now - self._best_at > 1.0:
+                        self.rtt = rtt
+                        self.offset = h["t_tx"] + 0.5 * rtt - now
+                        self._best_at = now
             if self.peer_epoch is None or h["epoch"] == self.peer_epoch:
                 self._last_peer, self._last_rx = h, now
                 if self.peer_epoch is None:
@@ -146,9 +163,10 @@ class Handshake:
         now = self.clock() if now is None else now
         self._receive(now)
         p = self._last_peer
-        if self.t0 is None and p is not None:
+        if p is not None and (self.t0 is None or (self._adopted and not self._committed)):
             if p["t0"] is not None and self.offset is not None and p.get("peer_epoch") in (None, self.epoch):
-                self.t0 = p["t0"] - self.offset       # the peer's tick 0 (its clock) on ours
+                self.t0 = p["t0"] - self.offset       # the peer's tick 0 (its clock) on ours, with the best offset
+                self._adopted = True
             elif self.role == "slave" and self.offset is not None and p["t0"] is None:
                 self.t0 = now + self.lead_s          # the leader fixes tick 0
         if now - self._last_tx >= 0.05:
@@ -177,7 +195,8 @@ class Handshake:
                 other = "slave" if self.role == "slave" else "master"
                 raise HandshakeError(f"the {p['role']} on this session is already paired with another {other} "
                                      f"(epoch {p['peer_epoch']}): stop that one first, or use another --session")
-            if self.t0 is not None:
+            if self.final(now):
+                self._committed = True
                 self._send(now)
                 return self.t0
             if stop is not None and stop.is_set():
@@ -188,6 +207,12 @@ class Handshake:
                     f"heard {self.hellos_heard} hellos but no round trip completed"
                 raise HandshakeError(f"no {peer} answered within {timeout_s:g} s ({heard}) {where}")
             time.sleep(0.005)
+
+    def final(self, now: float) -> bool:
+        """Whether tick 0 is settled: our own (the slave leads), or a converted one that is either in the past
+        (joining a running peer) or nearer than ``REFINE_UNTIL_S``; until then the conversion is refined with
+        the smallest round trip seen (the process waits for tick 0 anyway, so this costs no time)."""
+        return self.t0 is not None and (not self._adopted or self.t0 - now <= REFINE_UNTIL_S)
 
     def poll(self, now: float | None = None) -> None:
         """From the running loop: answer a (re)starting peer; cheap when nothing arrived."""

@@ -65,6 +65,51 @@ def test_both_sides_agree_on_tick0_in_true_time(offset_s, delay_s):
     assert hs["master"].rtt == pytest.approx(2 * delay_s, abs=2e-3)
 
 
+class SlowFirstWorld(World):
+    """The master's hellos of the first 0.3 s wait 40 ms on the way to the slave (a relay still starting), then the link is
+    symmetric at 0.5 ms: the first round trip's offset is 20 ms off."""
+
+    def channel(self, role):
+        world = self
+        peer = "slave" if role == "master" else "master"
+
+        class Ch:
+            def publish(self, frame):
+                slow = role == "master" and world.t < world.t_fast
+                world.queues[peer].append((world.t + (0.040 if slow else world.delay), frame))
+
+            def drain(self):
+                due = [f for t, f in world.queues[role] if t <= world.t]
+                world.queues[role] = [(t, f) for t, f in world.queues[role] if t > world.t]
+                return due
+        return Ch()
+
+
+def test_the_master_refines_a_converted_tick0_over_several_round_trips():
+    """The constructed failing case (seen through a real relay, twice in this session's full suites: the master
+    started 20-24 ms after the slave): converting the slave's tick 0 with its first, lopsided round trip. Kept
+    refining with the smallest round trip until tick 0 is 0.3 s away, the master lands on the slave's tick 0
+    within the fast link's asymmetry (none here)."""
+    world = SlowFirstWorld(12345.678, 0.0005)
+    world.t_fast = world.t + 0.3
+    hs = {r: Handshake(r, 1000 + i, world.channel(r), lead_s=1.0, clock=world.clock(r))
+          for i, r in enumerate(("master", "slave"))}
+    first_t0 = final_t0 = None
+    for _ in range(1200):                              # 1.2 s of 1 ms steps, tick 0 about 1 s ahead
+        world.t += 0.001
+        for h in hs.values():
+            h.step()
+        m = hs["master"]
+        if first_t0 is None and m.t0 is not None:
+            first_t0 = m.t0
+        if final_t0 is None and m.final(m.clock()):   # where wait() returns it
+            final_t0 = m.t0
+    true_slave = hs["slave"].t0 - world.offset
+    assert abs(first_t0 - true_slave) > 0.015          # the first conversion: ~20 ms off (the old behaviour)
+    assert final_t0 is not None and hs["master"].round_trips >= 10
+    assert abs(final_t0 - true_slave) < 1.5e-3         # refined: the 1 ms step of this world
+
+
 def test_late_master_adopts_the_running_slave_timeline():
     world = World(7.0, 0.002)
     hs = run_pair(world, 8000, master_from=6000)      # the master comes up 6 s after the slave
