@@ -606,17 +606,27 @@ def _resolve_dotted(cls: type, key: str) -> Any:
     return tp
 
 
-def key_reference(cls: type) -> str:
-    """A readable table of every scenario key: key, type, unit, default, range and meaning."""
-    rows = _rows(cls)
-    head = ("key", "type", "unit", "default", "range", "meaning")
-    table = [head] + [(r["key"], r["type"], r["unit"] or "-", _fmt_default(r["default"]), r["range"] or "-",
-                       r["help"]) for r in rows]
-    widths = [max(len(row[i]) for row in table) for i in range(5)]
-    out = []
-    for n, row in enumerate(table):
-        cells = [row[i].ljust(widths[i]) for i in range(5)] + [row[5]]
-        out.append("  ".join(cells).rstrip())
-        if n == 0:
-            out.append("  ".join("-" * w for w in widths) + "  " + "-" * 7)
+def key_reference(cls: type, width: int | None = None) -> str:
+    """Every scenario key as a block that fits ``width`` columns (default: the terminal's, at least 60)::
+
+        KEY = DEFAULT  (type, unit, range)
+            meaning
+
+    (A table with one column per field was 423-602 columns wide.)"""
+    import shutil
+    import textwrap
+    if width is None:
+        width = shutil.get_terminal_size(fallback=(100, 24)).columns
+    width = max(60, int(width))
+    out = ["KEY = DEFAULT  (type, unit, range)", "    meaning", ""]
+    for r in _rows(cls):
+        head = f"{r['key']} = {_fmt_default(r['default'])}"
+        about = "(" + ", ".join(x for x in (r["type"], r["unit"], r["range"]) if x) + ")"
+        if len(head) + 2 + len(about) <= width:
+            out.append(f"{head}  {about}")
+        else:
+            out.extend(textwrap.wrap(head, width, subsequent_indent="    ", break_on_hyphens=False) or [head])
+            out.extend(textwrap.wrap(about, width, initial_indent="    ", subsequent_indent="    "))
+        if r["help"]:
+            out.extend(textwrap.wrap(r["help"], width, initial_indent="    ", subsequent_indent="    "))
     return "\n".join(out) + "\n"

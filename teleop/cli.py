@@ -202,6 +202,15 @@ def _cmd_scenario_keys(args: argparse.Namespace) -> int:
     from common.config import key_reference
     from experiments import framework
 
+    if args.name in ("demo", "sweep", "master", "slave"):
+        # the demo, the sweep and the two processes all run a BilateralScenario (experiments/scenarios/demo.toml
+        # is one); 'teleop demo --help' sends users here
+        from link.scenario import BilateralScenario
+        print(f"scenario keys of teleop {args.name} (BilateralScenario; the demo's file is\n"
+              f"experiments/scenarios/demo.toml); set them with --set KEY=VALUE or a TOML file")
+        print()
+        print(key_reference(BilateralScenario), end="")
+        return 0
     if args.name:
         exp = framework.get(args.name)
         cls = exp.scenario_class
@@ -246,7 +255,8 @@ def _add_scenario(sub: argparse._SubParsersAction) -> None:
                                    "class when NAME is omitted.",
                        formatter_class=_Formatter)
     pk.add_argument("name", metavar="NAME", nargs="?", default=None,
-                    help="experiment name (default: all experiments)")
+                    help="experiment name, or demo (also sweep, master, slave: the BilateralScenario the "
+                         "demo, the sweep and the two processes run). Default: all experiments")
     pk.set_defaults(func=_cmd_scenario_keys)
     pw = ps.add_parser("show", help="print the resolved scenario as TOML",
                        description="Print the scenario NAME would run with (defaults, then --scenario, then "
@@ -339,8 +349,9 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
     if args.keys:
         from common.config import key_reference
 
-        print("scenario keys of teleop sweep (BilateralScenario); set them with --set KEY=VALUE or a TOML "
-              "file; per grid point the sweep sets arch, seed, to_slave/to_master.delay_ms and .loss_prob")
+        print("scenario keys of teleop sweep (BilateralScenario); set them with --set KEY=VALUE\n"
+              "or a TOML file; per grid point the sweep sets arch, seed,\n"
+              "to_slave/to_master.delay_ms and .loss_prob")
         print()
         print(key_reference(BilateralScenario), end="")
         return 0

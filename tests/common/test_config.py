@@ -335,13 +335,26 @@ def test_scenario_round_trip_property(inertia, x, seed, onsets):
 # --------------------------------------------------------------------------- key reference
 
 
-def test_key_reference_table():
-    text = key_reference(Scenario)
+def _key_block(lines: list[str], key: str) -> str:
+    """A key's block in :func:`key_reference`: its line and the indented lines under it."""
+    i = next(n for n, line in enumerate(lines) if line.startswith(key + " = "))
+    block = [lines[i]]
+    for line in lines[i + 1:]:
+        if not line.startswith("    "):
+            break
+        block.append(line.strip())
+    return " ".join(block)
+
+
+@pytest.mark.parametrize("width", [60, 100, 200])
+def test_key_reference_table(width):
+    text = key_reference(Scenario, width=width)
     lines = text.splitlines()
-    assert lines[0].split() == ["key", "type", "unit", "default", "range", "meaning"]
-    row = next(line for line in lines if line.startswith("slave.plant.inertia_kgm2"))
-    assert "float" in row and "kg·m²" in row and "0.01" in row and "> 0" in row and "rotor inertia" in row
-    master_mass = next(line for line in lines if line.startswith("master.plant.mass_kg"))
-    assert " 2.0 " in master_mass  # the default actually used, not the group class's
-    assert any(line.startswith("faults[].kind") and "one of drop, delay" in line for line in lines)
-    assert any(line.startswith("mode ") and "one of position, force" in line for line in lines)
+    assert lines[0] == "KEY = DEFAULT  (type, unit, range)"
+    assert max(len(line) for line in lines) <= width          # it fits the terminal (it was 423-602 wide)
+    row = _key_block(lines, "slave.plant.inertia_kgm2")
+    assert "float" in row and "kg·m²" in row and "= 0.01" in row and "> 0" in row and "rotor inertia" in row
+    master_mass = _key_block(lines, "master.plant.mass_kg")
+    assert "= 2.0 " in master_mass  # the default actually used, not the group class's
+    assert "one of drop, delay" in _key_block(lines, "faults[].kind")
+    assert "one of position, force" in _key_block(lines, "mode")

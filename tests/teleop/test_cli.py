@@ -185,3 +185,14 @@ def test_summary_values_print_with_their_units_or_none():
     assert "measured 0.25 <= 0.5\n" in out
     assert "  ratio = 0.5\n" in out and "  stable = true\n" in out and "  peak = 0.03 N·m\n" in out
     assert "  mode_fraction = position 0.4, force+ 0.6\n" in out
+
+
+def test_scenario_keys_of_the_demo_fit_an_80_column_terminal(capsys, monkeypatch):
+    """'teleop demo --help' points to 'teleop scenario keys NAME': the demo is a name it knows, and the
+    reference fits the terminal (it was 423-602 columns wide)."""
+    from teleop import cli
+    monkeypatch.setenv("COLUMNS", "80")
+    assert cli.main(["scenario", "keys", "demo"]) == 0
+    out = capsys.readouterr().out
+    assert "slave.force_limit = 0.03" in out and "slave.drive.trip_speed_rad_s = 30.0" in out
+    assert max(len(line) for line in out.splitlines()) <= 80
