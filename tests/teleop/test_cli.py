@@ -130,7 +130,9 @@ def test_scenario_keys(toys, capsys):
     assert cli.main(["scenario", "keys", "fig3.2"]) == 0
     out = capsys.readouterr().out
     assert "CliScenario" in out
-    row = next(line for line in out.splitlines() if line.startswith("motor.inertia_kgm2"))
+    lines = out.splitlines()
+    i = next(n for n, line in enumerate(lines) if line.startswith("motor.inertia_kgm2"))
+    row = " ".join([lines[i]] + [ln.strip() for ln in lines[i + 1:i + 3] if ln.startswith("    ")])  # its block
     assert "kg·m²" in row and "> 0" in row and "rotor inertia" in row
     assert cli.main(["scenario", "keys"]) == 0
     out = capsys.readouterr().out
