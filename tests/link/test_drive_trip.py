@@ -127,3 +127,38 @@ def test_a_tripped_run_is_a_fault_on_the_console():
                                      "limit": 30.0, "unit": "rad/s"}}}
     lines = run_faults(summary, 1e-4)
     assert any("drive tripped (overspeed: 31.2 rad/s past its 30 rad/s trip) at t = 1.6377 s" in x for x in lines)
+
+
+def test_real_processes_a_tripped_slave_brakes_stays_and_says_so(tmp_path, load_harness):
+    """Real processes beside the load harness: a slave whose overspeed trip (set to 0.3 rad/s, below the demo's
+    approach) fires in the approach brakes from that tick on, stays where it stopped while the master keeps
+    pushing, logs every tick, and names the trip in summary.json and its faults (seen by hand: 'drive tripped
+    (overspeed: 2.9 rad/s past its 0.3 rad/s trip) at t = 3.0234 s')."""
+    import sys
+    import uuid
+    from pathlib import Path
+    sys.path.insert(0, str(Path(__file__).parent))
+    import proc_helpers as ph
+    procs = ph.Procs(ph.child_env(tmp_path))
+    try:
+        session = "t" + uuid.uuid4().hex[:10]
+        ep = f"tcp/127.0.0.1:{ph.free_port()}"
+        trip = ["slave.drive.trip_speed_rad_s=0.3"]
+        s = procs.start_side("slave", tmp_path / "slave", session, listen=ep, duration_s=6.0, overrides=trip)
+        m = procs.start_side("master", tmp_path / "master", session, connect=ep, duration_s=6.0, overrides=trip)
+        assert ph.Procs.wait(s, 120) == 0, ph.log_text(tmp_path / "slave")
+        assert ph.Procs.wait(m, 60) == 0, ph.log_text(tmp_path / "master")
+    finally:
+        procs.cleanup()
+    summ = ph.read_summary(tmp_path / "slave")
+    tr = summ["drive"]["tripped"]
+    assert tr is not None and tr["reason"] == "overspeed" and tr["limit"] == 0.3 and abs(tr["value"]) > 0.3
+    assert any(f.startswith("drive tripped (overspeed") for f in summ["faults"]), summ["faults"]
+    assert summ["ticks_logged"] == summ["ticks_run"]
+    rec = ph.read_records(tmp_path / "slave")
+    after = rec["tick"] >= tr["tick"] + 1000            # 0.1 s after the trip (the brake's 5 ms time constant)
+    assert after.sum() > 10_000
+    x = rec["position/true"][after]
+    assert np.ptp(x) < 0.01                             # braked and held, while the master kept pushing
+    assert np.max(np.abs(rec["force/true"])) <= 1.1 * 0.03
+    assert ph.read_summary(tmp_path / "master")["drive"]["tripped"] is None    # the master's own trip is 100
