@@ -12,7 +12,7 @@ the operator's hand). Unscaled: alpha = beta = 1 (5.1)-(5.2).
 * (c) task-based decentralised (5.10)-(5.43): :class:`TaskLaw`, the same law on both sides. Position task
   ``sigma_x = C e_x + e_x_dot`` with ``e_x = x_s - alpha x_m`` (5.15)-(5.18), force task
   ``sigma_f = F_m + beta F_s`` (5.16), (5.25); ``B_t = T B`` (5.34) with the environments' estimated damping
-  (it is singular without, THESIS-NOTES), and ``u_k = u_{k-1} - lambda B_t^{-1} (sigma_t_dot + D_t sigma_t)``
+  (it is singular without, docs/thesis-interpretation.md), and ``u_k = u_{k-1} - lambda B_t^{-1} (sigma_t_dot + D_t sigma_t)``
   (5.43). The law is written for N >= 2 peers (peer 0 the master, 1..N-1 slaves): N-1 position consensus
   tasks ``x_i - alpha_i x_0`` and one force-balance task ``F_0 + sum_i beta_i F_i``; the two-peer case is
   the thesis's. Every peer computes the whole ``u`` from its fresh own signals and the others' delayed ones

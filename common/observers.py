@@ -3,7 +3,7 @@
 (3.34) solves the motion equation (A.1.1) for the external torque on the device,
 ``tau_ext = J q'' + K_m q' - K_t i``, and (3.35) low-pass filters it. Differentiating encoder counts twice is
 hopeless without the filter, and a first-order filter passes the quantisation spikes; this observer uses a
-second-order, critically damped low-pass ``w^2/(s+w)^2`` (two cascaded exact first-order sections; THESIS-NOTES).
+second-order, critically damped low-pass ``w^2/(s+w)^2`` (two cascaded exact first-order sections; docs/thesis-interpretation.md).
 
 Discrete form: with the current held over each step, the centred second difference of the position satisfies
 ``J (q_k - 2 q_{k-1} + q_{k-2}) / dt^2 = K_t (i_{k-1} + i_{k-2}) / 2`` exactly for a pure inertia, so all terms

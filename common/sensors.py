@@ -2,7 +2,7 @@
 
 All noise is Gaussian, drawn from a seeded numpy Generator in blocks so the per-sample cost stays small and a
 given seed always yields the same sequence. Units are SI: rad for the encoder, m for the strain gauge, N for the
-load cell. The thesis gives no resolution for the strain gauge or load cell (THESIS-NOTES); the defaults below
+load cell. The thesis gives no resolution for the strain gauge or load cell (docs/thesis-interpretation.md); the defaults below
 are our choice: 0.1 nm strain-gauge noise (what the sub-nanometre steps of Figs 3.14-3.16 need) and a 2 mN
 load-cell noise.
 """

@@ -111,7 +111,7 @@ class SlaveParams(Params):
     # -- the PEA slave (plant_kind = "pea") --
     pea: PEAParams = param(factory=PEAParams, help="the PEA slave (Table A.2, Bouc-Wen hysteresis on)")
     strain_gauge: NoisySensorParams = param(factory=lambda: NoisySensorParams(noise_std=0.1e-9, seed=11),
-                                            help="the PEA's strain gauge (m); 0.1 nm noise (THESIS-NOTES)")
+                                            help="the PEA's strain gauge (m); 0.1 nm noise (docs/thesis-interpretation.md)")
     load_cell: NoisySensorParams = param(factory=lambda: NoisySensorParams(noise_std=2e-3, seed=12),
                                          help="the load cell against the PEA's tip (N, force on the environment)")
     pea_smmrc: SMMRCParams = param(factory=lambda: PEA_MRC, help="SMMRC (3.51) dictating the nominal PEA")

@@ -12,7 +12,7 @@ Implemented (thesis equation numbers):
 
 * :class:`SMPC` position control (3.19), ``sigma = C e + e_dot`` (3.8)-(3.9) with ``e = x_ref - x`` (3.7),
   ``u_k = u_{k-1} + lambda [G_x B]^{-1} (sigma_dot + D sigma)``. ``K_x`` cancels between sigma and
-  ``[G_x B]^{-1}`` and is not a parameter (THESIS-NOTES); ``lambda`` scales ``[G_x B]^{-1} = M / b_u``.
+  ``[G_x B]^{-1}`` and is not a parameter (docs/thesis-interpretation.md); ``lambda`` scales ``[G_x B]^{-1} = M / b_u``.
   ``sigma_dot`` is the backward difference, as in the workable reading of (2.20)-(2.21); the error derivative
   is low-pass filtered (first order, ``deriv_cutoff_rad_s``) because differencing encoder counts spikes.
   Optionally (beyond the thesis, off by default) a velocity-capped manifold bounds the device's speed.
@@ -20,7 +20,7 @@ Implemented (thesis equation numbers):
   ``D0 - D1/(1+D2|e|)`` (Fig. 3.18a) and ``second_unbounded`` ``D0 + D1|e|`` (Fig. 3.18b).
 * :class:`SMFC` force control (3.32), ``sigma_f = F_ref - F`` (3.20)-(3.21) with ``F`` the force on the
   environment. ``[G_f A_ext B]^{-1} = M / (b_ext b_u)`` contains only the environment's damping, which is
-  unknown and singular for a pure spring (THESIS-NOTES); ``damping_estimate`` acts as the gain.
+  unknown and singular for a pure spring (docs/thesis-interpretation.md); ``damping_estimate`` acts as the gain.
 * :class:`SMDisturbanceCompensator` (2.33), the second sigma of Section 2.4, ``sigma_dis = e_hat_dot +
   C e_hat`` with ``e_hat = p - p_hat`` the error from the nominal linear model (2.23), so that on the manifold
   the plant behaves as the nominal model (2.36). The plant receives ``u - u_dis``.
@@ -117,7 +117,7 @@ class SMPCParams(Params):
 
     c_per_s: float = param(60.0, unit="1/s", help="C_x: manifold sigma = C e + e_dot (3.9)", min=0.0)
     slope: SlopeParams = param(factory=SlopeParams, help="D_x, constant or adaptive (3.54)")
-    lam: float = param(0.05, unit="1", help="lambda: scale on [G_x B]^{-1} (THESIS-NOTES)", min=0.0,
+    lam: float = param(0.05, unit="1", help="lambda: scale on [G_x B]^{-1} (docs/thesis-interpretation.md)", min=0.0,
                        min_exclusive=True)
     deriv_cutoff_rad_s: float = param(1500.0, unit="rad/s",
                                       help="low-pass on the error derivative (0 = raw backward difference)",
@@ -506,7 +506,7 @@ class SMPEEParams(Params):
                            min_exclusive=True)
     stiffness_estimate: float = param(100.0, unit="N·m/rad or N/m",
                                       help="K_hat in [D_f G_f A_hat]^{-1}; must be much larger than the wall's "
-                                           "stiffness (THESIS-NOTES)", min=0.0, min_exclusive=True)
+                                           "stiffness (docs/thesis-interpretation.md)", min=0.0, min_exclusive=True)
     sigma_dot_cutoff_rad_s: float = param(300.0, unit="rad/s", help="low-pass on the force error derivative",
                                           min=0.0)
     margin_gain: float = param(0.2, unit="rad/(N·m) or m/N",

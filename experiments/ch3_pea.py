@@ -22,7 +22,7 @@ sensor noise).
   plant and the hysteresis settle) so that the sub-nanometre steps are steps of a loaded actuator, as on the
   real bench. The same input without the SMMRC is run as the comparison (hysteresis makes it miss the target).
 
-Readings of the thesis used here (THESIS-NOTES): the SMMRC's sign is '-' (see :class:`common.smc.SMMRC`), its
+Readings of the thesis used here (docs/thesis-interpretation.md): the SMMRC's sign is '-' (see :class:`common.smc.SMMRC`), its
 sigma is a state error between plant and model, and the tuned gains (``experiments.pea_presets``) are large
 because the laws' nominal ``B = [0; T_em/m]`` treats the stiffness-dominated PEA as a double integrator.
 The force experiments run on the raw hysteretic plant (the thesis introduces the SMMRC-dictated plant only

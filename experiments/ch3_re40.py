@@ -21,7 +21,7 @@ at ``t_k``, and the plant holds ``u_k`` over ``[t_k, t_{k+1})``. Recorded arrays
   position reference that pushes into a wall on each side and constant +-F_lim torque references; plus a
   first-contact overshoot table over approach speeds x wall stiffnesses and a run at two other limits.
 
-Readings and choices (see THESIS-NOTES and the docstrings of :mod:`common.smc`):
+Readings and choices (see docs/thesis-interpretation.md and the docstrings of :mod:`common.smc`):
 
 * SMPC gains. ``lambda`` scales ``[G_x B]^{-1}`` and the error derivative is low-pass filtered. The one-count
   square wave needs a fast derivative (``deriv_cutoff 1000 rad/s``, ``lambda 0.05``) so that the derivative
@@ -31,14 +31,14 @@ Readings and choices (see THESIS-NOTES and the docstrings of :mod:`common.smc`):
   derivative (``300 rad/s``, ``lambda 0.02``) and the adaptive slope ``second_unbounded`` (``D0 = 100 /s``,
   ``D1 = 1e4 /(s rad)``: 131 /s at one count). Its reference is ``-cos`` (it starts at rest, no velocity
   step), so the large-D1 transient of a ``sin`` start does not occur.
-* Force control (3.32): the environment damping estimate in ``[G_f A_ext B]^{-1}`` is a gain (THESIS-NOTES);
+* Force control (3.32): the environment damping estimate in ``[G_f A_ext B]^{-1}`` is a gain (docs/thesis-interpretation.md);
   3 N·m·s/rad with ``D_f = 300 /s`` was robust over wall speeds 0-3 rad/s in simulation.
 * Observer noise band. With the encoder, the observer's noise is the response of its filter to one count
   transition: the second difference of a one-count step is a doublet of momentum ``J res / dt``, which the
   second-order filter ``w^2/(s+w)^2`` turns into a transient of peak ``J res w^2`` (1.70 mN·m at 200 rad/s).
   This band (a property of the observer, not of a run) is the yardstick of the observer claims.
 * Hybrid controller: ``margin_gain`` follows the wall stiffness estimate, ``k_b = margin_kb_ke / K_est``
-  (``margin_kb_ke = 1.5``). THESIS-NOTES suggests about 0.4; here 0.4 made the force rise take more than a
+  (``margin_kb_ke = 1.5``). docs/thesis-interpretation.md (4.3/4.4) says about 0.4; here 0.4 made the force rise take more than a
   second on a 2 N·m/rad wall and, worse, the small cap (``k_b F_lim`` in free space) starved the SMPC when
   the rotor leaves a wall: it must unwind the ~1.8 A that held the limit while the capped error winds its
   integral up, and the rotor then crossed free space too fast and bounced between the walls. A stiffer

@@ -6,7 +6,7 @@ hysteresis on, the strain gauge (0.1 nm noise) and the load cell (2 mN noise) of
 checked over seeds 1-5 and with the plant off its nominal values (k, T_em +-10 %, m +20 %, c x2, a wider
 hysteresis alpha = 0.5).
 
-Why the numbers are so large (THESIS-NOTES): the laws invert the nominal ``B = [0; T_em/m]``, i.e. they treat
+Why the numbers are so large (docs/thesis-interpretation.md): the laws invert the nominal ``B = [0; T_em/m]``, i.e. they treat
 the stiffness-dominated PEA (poles near -1.19e4 and -7.3e5 rad/s, ``m/k = 1.155e-10 s^2``) as a double
 integrator. Over one 1e-4 s step the slow pole reaches ``1 - e^{-1.19} = 0.70`` of its static response.
 

@@ -342,7 +342,7 @@ class SlaveSide:
             raise ValueError(f"unknown architecture {arch!r}")
         # the velocity limit on the device itself (RE-40): the SMPC's (a, b) or the task law's (c) velocity-capped
         # manifold, acting on the observed velocity (or, without the observer, on the error's rate). Not on the PEA: its SMPC is
-        # an integral law on a stiffness-dominated plant (THESIS-NOTES), whose sigma is no velocity error (to
+        # an integral law on a stiffness-dominated plant (docs/thesis-interpretation.md), whose sigma is no velocity error (to
         # move at v it needs sigma ~ 9 v), so a capped sigma stalls it near 0.1x the limit; its tracking is
         # tight enough that the limited reference bounds it (tests/link/test_limits.py).
         v_lim = (p.reference_limits()[2] if p.velocity_limit_device and arch in ("a", "b", "c") and not self.pea
