@@ -42,6 +42,9 @@ def warm(stream=sys.stderr, quiet: bool = False) -> float:
                        miss_slave=lockstep.miss_pattern(n, 0.3, (1, 3), seed=2))
     from experiments.fused import run_nodes_fused      # the fused lockstep driver (one compiled loop)
     run_nodes_fused(sc)
+    import numpy as np
+    from common.runtime.simplify import simplify       # the Rerun sender's line simplification
+    simplify(np.arange(5.0), np.array([0.0, 1.0, np.nan, 1.0, 0.0]), 0.0)
     dt = time.monotonic() - t0
     # the one line even with --quiet: how long the compile (or the cache load) took
     what = "ran uncompiled (NUMBA_DISABLE_JIT=1)" if JIT_DISABLED else "compiled simulation core ready"

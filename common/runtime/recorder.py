@@ -73,6 +73,14 @@ __all__ = ["Recorder", "RerunSink", "TelemetryProcess", "rrd_segments", "SEGMENT
 
 #: Saved recordings start a new .rrd file (segment) every this many seconds (see the module docstring).
 SEGMENT_S = 30.0
+#: The live view's line simplification (:mod:`common.runtime.simplify`): a channel's samples are thinned so
+#: that the lines between the kept ones pass within this fraction of the channel's range (seen so far) of
+#: every tick; 1e-4 is a tenth of a pixel on a 1000-pixel plot of that range. The loop lateness, noisy at the
+#: microsecond level, gets 1e-3 (one pixel). Measured on an 8 s demo's records: 12 channels at 10 kHz
+#: (2.7 MB/s per side in Rerun) thin to 13,100-17,300 points per second, 0.35-0.46 MB/s. The tick log keeps
+#: every tick at full precision.
+SIMPLIFY_REL = {"timing/lateness_us": 1e-3}
+SIMPLIFY_REL_DEFAULT = 1e-4
 
 _log = logging.getLogger(__name__)
 
@@ -224,6 +232,7 @@ class RerunSink:
         spawn_port: int = 9876,
         flush_timeout_s: float = 2.0,
         segment_s: float | None = SEGMENT_S,
+        simplify: bool = True,
     ) -> None:
         if mode not in _MODES:
             raise ValueError(f"mode must be one of {_MODES}, got {mode!r}")
@@ -238,6 +247,11 @@ class RerunSink:
         self.errors = 0
         self.batches_sent = 0
         self.rows_sent = 0
+        self.points_sent = 0          # (tick, value) points handed to Rerun after the line simplification
+        self.values_offered = 0       # values it was given (rows x channels)
+        self.simplify = bool(simplify)
+        self.points_by_channel: dict[str, int] = {}
+        self._span: dict[str, list[float]] = {}
         self._flush_timeout_s = float(flush_timeout_s)
         self._segment_s = float(segment_s) if segment_s else 0.0
         if self._segment_s < 0:
@@ -389,15 +403,28 @@ class RerunSink:
             # Durations as exact integer nanoseconds: rerun's float-seconds path truncates (0.0003 s -> 299999 ns).
             dur = (ticks * int(round(dt_s * 1e9))).astype("timedelta64[ns]")
             indexes = [rr.TimeColumn("tick", sequence=ticks), rr.TimeColumn("time", duration=dur)]
+            x = ticks.astype(np.float64)
+            thin = self.simplify and ticks.size > 2 and bool(np.all(np.diff(ticks) > 0))
             for channel, values in batch.items():
                 if channel == "tick":
                     continue
+                v = np.asarray(values, dtype=np.float64)
+                idx = indexes
+                if thin:
+                    keep = self._keep(channel, x, v)
+                    if not keep.all():
+                        idx = [rr.TimeColumn("tick", sequence=ticks[keep]),
+                               rr.TimeColumn("time", duration=dur[keep])]
+                        v = v[keep]
                 self._rec.send_columns(
                     self._entity(channel),
-                    indexes=indexes,
-                    columns=rr.Scalars.columns(scalars=np.asarray(values, dtype=np.float64)),
+                    indexes=idx,
+                    columns=rr.Scalars.columns(scalars=v),
                     strict=True,
                 )
+                self.points_sent += int(v.size)
+                self.points_by_channel[channel] = self.points_by_channel.get(channel, 0) + int(v.size)
+                self.values_offered += int(ticks.size)
             if self.mode == "save":
                 # wait until rerun has written this batch: a writer that falls behind (a starved, nice-10 child)
                 # then shows as a backlog in our shared-memory ring, which TelemetryProcess's sender decimates
@@ -409,6 +436,19 @@ class RerunSink:
         except Exception as exc:  # noqa: BLE001 - telemetry never stops the loop
             self._failed("send", exc)
             return False
+
+    def _keep(self, channel: str, x: np.ndarray, v: np.ndarray) -> np.ndarray:
+        """The samples of one channel's batch to send (:mod:`common.runtime.simplify`), its tolerance a
+        fraction (:data:`SIMPLIFY_REL`) of the channel's range seen so far."""
+        from common.runtime.simplify import simplify
+        fin = v[np.isfinite(v)]
+        span = self._span.get(channel)
+        if fin.size:
+            lo, hi = float(fin.min()), float(fin.max())
+            span = [lo, hi] if span is None else [min(span[0], lo), max(span[1], hi)]
+            self._span[channel] = span
+        tol = SIMPLIFY_REL.get(channel, SIMPLIFY_REL_DEFAULT) * ((span[1] - span[0]) if span else 0.0)
+        return simplify(x, v, tol)
 
     def send_blueprint(self, sides: Sequence[str] = ("master", "slave")) -> bool:
         """The panels of :meth:`_blueprint`, time panel on ``time``."""
@@ -490,7 +530,9 @@ _HDR_WORDS = 24
  _STRIDE_MAX,   # Rerun sender: the largest decimation (rows gone past per row sent) of one pass, x1000
  _RMODE,        # Rerun sender: what its sink does (index into _MODES; -1 until known)
  _LOST,         # tick-log writer: rows known missing from the log (a log cut short behind its writer's back)
- ) = range(17)
+ _PTS,          # Rerun sender: points (tick, value) handed to Rerun after the line simplification
+ _OFFERED,      # Rerun sender: values it simplified (rows sent x channels)
+ ) = range(19)
 
 #: Rows per tick-log chunk at most (a writer catching up after a stall writes several): 6.8 MB at 12 channels.
 _LOG_CHUNK_ROWS = 1 << 16
@@ -979,7 +1021,8 @@ class TelemetryProcess:
         ``unlogged`` = recorded - logged (0 after close), ``log_errors`` failed writes (retried),
         ``backlog_log_max_s`` the tick-log writer's largest backlog, ``logger_restarts`` writers replaced after
         dying or stalling, ``salvaged`` rows this process appended itself, ``salvage`` whether either happened.
-        Rerun: ``rerun_mode`` what the sender's sink does, ``sent`` rows sent, ``rerun_withheld`` rows not sent
+        Rerun: ``rerun_mode`` what the sender's sink does, ``sent`` rows sent (``rerun_points_sent`` the points
+        of those rows' values left after the line simplification, of ``rerun_values_offered``), ``rerun_withheld`` rows not sent
         (decimated or skipped; after close sent + withheld == recorded), ``rerun_stride_max`` the largest
         decimation of one batch, ``backlog_rerun_max_s`` the sender's largest backlog, ``errors`` failed Rerun
         calls."""
@@ -991,7 +1034,8 @@ class TelemetryProcess:
                "ring_s": self.capacity * dt, "alive": self.alive,
                "rerun_mode": _MODES[hv[_RMODE]] if hv[_RMODE] >= 0 else ("off" if self._mode == "off" else None),
                "sent": hv[_SENT], "rerun_withheld": hv[_WITHHELD], "rerun_stride_max": hv[_STRIDE_MAX] / 1000,
-               "backlog_rerun_max_s": hv[_RR_MAXB] * dt, "errors": hv[_ERR]}
+               "backlog_rerun_max_s": hv[_RR_MAXB] * dt, "errors": hv[_ERR],
+               "rerun_points_sent": hv[_PTS], "rerun_values_offered": hv[_OFFERED]}
         if self.log_path is not None:
             logged = hv[_LOGGED]
             out.update({"logged": logged, "unlogged": self._w - logged, "log_errors": hv[_LOGERR],
@@ -1178,6 +1222,12 @@ def _rerun_child(cfg: dict, shm) -> None:
             return
         if cfg["blueprint"]:
             sink.send_blueprint()
+        if sink.simplify:
+            # load the compiled line simplification now, at nice 0: loading numba and the kernel at the first
+            # batch, at nice 10 beside the loops, left a 4-5 s backlog the sender then decimated (47k rows of a
+            # 15 s demo withheld)
+            from common.runtime.simplify import simplify
+            simplify(np.arange(3.0), np.zeros(3), 0.0)
         # set up at nice 0 (importing rerun is ~1-2 CPU seconds: at nice 10 beside a few busy processes it took
         # more than a minute), send at nice 10: every thread, rerun's own included (nice is per thread on Linux)
         _renice(os.getpid(), 10)
@@ -1206,6 +1256,8 @@ def _rerun_child(cfg: dict, shm) -> None:
                     if (w - rr) * 1000 // len(chunk) > hv[_STRIDE_MAX]:
                         hv[_STRIDE_MAX] = (w - rr) * 1000 // len(chunk)
                 hv[_SENT] += sent
+                hv[_PTS] = sink.points_sent
+                hv[_OFFERED] = sink.values_offered
                 hv[_WITHHELD] += (w - rr) - sent
                 rr = w
                 hv[_RR] = rr

@@ -424,7 +424,8 @@ def test_rerun_sink_splits_a_saved_recording_into_verified_segments_with_every_r
 
     tmp_path, env = rerun_env
     path = tmp_path / "master.rrd"
-    sink = RerunSink("rec-seg-1", "teleop_test", "master", "save", path=str(path), segment_s=0.2)
+    sink = RerunSink("rec-seg-1", "teleop_test", "master", "save", path=str(path), segment_s=0.2,
+                     simplify=False)      # every row counted: the simplification has its own test
     assert sink.send_blueprint()
     for batch in _batches(6, 200):
         assert sink.send(batch, batch["tick"], 1e-4)
@@ -465,7 +466,8 @@ def test_rerun_sink_one_file_without_segments_and_a_failed_segment_keeps_the_fil
     real = recorder_mod._segment_path
     monkeypatch.setattr(recorder_mod, "_segment_path",
                         lambda p, i: real(p, i) if i == 0 else str(tmp_path / "missing" / f"x-{i}.rrd"))
-    sink = RerunSink("rec-seg-3", "teleop_test", "slave", "save", path=str(tmp_path / "s.rrd"), segment_s=0.05)
+    sink = RerunSink("rec-seg-3", "teleop_test", "slave", "save", path=str(tmp_path / "s.rrd"), segment_s=0.05,
+                     simplify=False)
     for batch in _batches(4, 100):
         assert sink.send(batch, batch["tick"], 1e-4)  # a segment that cannot be opened never fails a send
         time.sleep(0.08)
@@ -525,7 +527,8 @@ def test_telemetry_process_sends_the_rows_from_a_child(rerun_env):
     tmp_path, env = rerun_env
     path = tmp_path / "slave.rrd"
     tp = TelemetryProcess(CHANNELS, 4096, 1e-4, interval_s=0.02, blueprint=True,
-                          recording_id="tp-rec", app_id="teleop_test", side="slave", mode="save", path=str(path))
+                          recording_id="tp-rec", app_id="teleop_test", side="slave", mode="save", path=str(path),
+                          simplify=False)       # every row counted: the simplification has its own test
     assert tp.warnings == [] and tp.alive and set(tp.pids) == {"rerun"}
     _paced(tp, 12_000)
     final = tp.close()
@@ -546,7 +549,7 @@ def test_telemetry_process_child_writes_segments_holding_every_row(rerun_env):
     tmp_path, env = rerun_env
     path = tmp_path / "master.rrd"
     tp = TelemetryProcess(CHANNELS, 20_000, 1e-4, interval_s=0.05, recording_id="tp-seg", app_id="teleop_test",
-                          side="master", mode="save", path=str(path), segment_s=0.3)
+                          side="master", mode="save", path=str(path), segment_s=0.3, simplify=False)
     _paced(tp, 12_000, rows_per_burst=1000, burst_s=0.1)
     final = tp.close()
     assert final["sent"] + final["rerun_withheld"] == 12_000 and final["sent"] > 6000, final
@@ -559,6 +562,29 @@ def test_telemetry_process_child_writes_segments_holding_every_row(rerun_env):
         for ent, n in _scalar_rows(_rerun(env, "rrd", "print", "-v", f).stdout).items():
             total[ent] = total.get(ent, 0) + n
     assert total == {f"/master/{name}": final["sent"] for name in [*CHANNELS, STRIDE_CHANNEL]}
+
+
+def test_the_live_view_is_thinned_within_its_tolerance_and_the_file_holds_what_was_sent(rerun_env):
+    """With the line simplification (the default), a smooth channel and a flag go to Rerun as a few points
+    each, the file holds exactly the points the sink counted per entity, and TelemetryProcess reports them.
+    The bound itself (every tick within the tolerance) is tests/common/test_simplify.py's."""
+    tmp_path, env = rerun_env
+    sink = RerunSink("rec-thin", "teleop_test", "master", "save", path=str(tmp_path / "m.rrd"))
+    n = 2500
+    ticks = np.arange(n, dtype=np.int64)
+    batch = {name: np.zeros(n) for name in CHANNELS}
+    batch["position/true"] = np.sin(2 * np.pi * 0.5 * ticks * 1e-4)       # smooth
+    batch["link/safe"] = (ticks >= 1000).astype(float)                      # a step
+    batch["timing/lateness_us"] = np.random.default_rng(0).normal(0, 5, n)  # noise: kept
+    for k in range(4):
+        assert sink.send(batch, ticks + k * n, 1e-4)
+    sink.close()
+    pts = sink.points_by_channel
+    assert pts["link/safe"] <= 4 * 4 and pts["position/true"] < 0.05 * 4 * n
+    assert pts["timing/lateness_us"] > 0.9 * 4 * n
+    assert sink.values_offered == 4 * n * len(batch) and sink.points_sent == sum(pts.values())
+    out = _rerun(env, "rrd", "print", "-v", str(tmp_path / "m.rrd")).stdout
+    assert _scalar_rows(out) == {f"/master/{name}": pts[name] for name in batch}
 
 
 def test_telemetry_process_never_waits_for_rerun(rerun_env):

@@ -88,7 +88,8 @@ def test_a_stalled_rerun_sender_loses_no_tick(rerun_env):
     tmp = rerun_env
     log_path = tmp / "master.ticklog"
     tp = TelemetryProcess(CH, int(2.0 / DT), DT, interval_s=0.25, recording_id="stall-rerun", app_id="teleop_test",
-                          side="master", mode="save", path=str(tmp / "master.rrd"), log_path=log_path)
+                          side="master", mode="save", path=str(tmp / "master.rrd"), log_path=log_path,
+                          simplify=False)       # every row Rerun got is counted in the file below
     assert tp.warnings == []
     pid = _rerun_pid(tp)
     try:
