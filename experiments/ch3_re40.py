@@ -489,7 +489,7 @@ class HybridScenario(Params):
     reference: Trajectory = param(factory=_hybrid_reference, unit="rad", help="position reference")
     wall_pos: WallParams = param(factory=_wall_pos, help="obstacle on the + side (side must be +1)")
     wall_neg: WallParams = param(factory=_wall_neg, help="obstacle on the - side (side must be -1)")
-    force_limit_nm: float = param(0.03, unit="N·m", help="F_lim: references +F_lim and -F_lim", min=0.0,
+    force_limit: float = param(0.03, unit="N·m", help="F_lim: references +F_lim and -F_lim", min=0.0,
                                   min_exclusive=True)
     steady_after_contact_s: float = param(0.8, unit="s",
                                           help="steady window starts this long after each contact begins", min=0.0)
@@ -501,7 +501,7 @@ class HybridScenario(Params):
     current_fraction_bound: float = param(0.5, unit="1",
                                           help="claim: |i| during contact <= this x current limit", min=0.0,
                                           min_exclusive=True)
-    other_limits_nm: tuple[float, ...] = param((0.02, 0.04), unit="N·m", help="extra runs at these limits", min=0.0)
+    other_force_limits: tuple[float, ...] = param((0.02, 0.04), unit="N·m", help="extra runs at these limits", min=0.0)
     other_limits_duration_s: float = param(4.5, unit="s", help="simulated time of each extra-limit run (one "
                                                                "period of the default sine touches both walls)",
                                            min=0.0, min_exclusive=True)
@@ -596,7 +596,7 @@ def _contact_runs(mask: np.ndarray) -> list[tuple[int, int]]:
 
 
 def run_sine_hybrid(sc: HybridScenario, f_lim: float | None = None, duration_s: float | None = None) -> dict:
-    f_lim = sc.force_limit_nm if f_lim is None else f_lim
+    f_lim = sc.force_limit if f_lim is None else f_lim
     dt = sc.dt_s
     n = _n_ticks(sc.duration_s if duration_s is None else duration_s, dt)
     t = np.arange(n) * dt
@@ -653,7 +653,7 @@ def hybrid_steady(sc: HybridScenario, d: dict) -> dict[str, float]:
 
 def approach_overshoot(sc: HybridScenario, speed: float, stiffness: float, f_lim: float | None = None) -> dict:
     """Ramp at ``speed`` from rest at 0 into one wall at ``sweep_wall_rad``; first-contact peak vs the limit."""
-    f_lim = sc.force_limit_nm if f_lim is None else f_lim
+    f_lim = sc.force_limit if f_lim is None else f_lim
     dt = sc.dt_s
     xw = sc.sweep_wall_rad
     target = xw + f_lim / stiffness + 0.3     # far enough beyond the wall that the limit, not the target, binds
@@ -713,10 +713,10 @@ def run_fig4_5(sc: HybridScenario, out: Path) -> ExperimentResult:
     m["case_max_current_a"] = case["max_current_a"]
     # other limits
     others = []
-    for fl in sc.other_limits_nm:
+    for fl in sc.other_force_limits:
         dd = run_sine_hybrid(sc, f_lim=fl, duration_s=sc.other_limits_duration_s)
         s = hybrid_steady(sc, dd)
-        others.append({"force_limit_nm": fl, **{k: s[k] for k in ("steady_pos_worst_window_mean_rel_dev",
+        others.append({"force_limit": fl, **{k: s[k] for k in ("steady_pos_worst_window_mean_rel_dev",
                                                                    "steady_neg_worst_window_mean_rel_dev",
                                                                    "steady_pos_max_rel_dev", "steady_neg_max_rel_dev",
                                                                    "steady_pos_mean_rel_dev", "steady_neg_mean_rel_dev",
@@ -761,14 +761,14 @@ def run_fig4_5(sc: HybridScenario, out: Path) -> ExperimentResult:
         Claim("steady contact torque on the - wall within tolerance of -F_lim (worst contact's |mean F/F_lim - 1|)",
               m["steady_neg_worst_window_mean_rel_dev"], "<=", tol, "1"),
         Claim(f"first-contact overshoot, {sc.overshoot_case_speed_rad_s} rad/s into {sc.overshoot_case_stiffness} "
-              f"N·m/rad, F_lim {sc.force_limit_nm * MNM:g} mN·m", case["overshoot"], "<=", sc.overshoot_bound, "1"),
+              f"N·m/rad, F_lim {sc.force_limit * MNM:g} mN·m", case["overshoot"], "<=", sc.overshoot_bound, "1"),
         Claim("the limit comes from the controller: max |i| during contact / current limit",
               m["contact_max_current_fraction"], "<=", sc.current_fraction_bound, "1"),
         Claim("the controller is in a force mode during contact (fraction of contact time)",
               m["force_mode_fraction_during_contact"], ">=", 0.9, "1"),
     ]
     for o in others:
-        fl = o["force_limit_nm"] * MNM
+        fl = o["force_limit"] * MNM
         claims.append(Claim(f"limit {fl:g} mN·m: steady + contact torque within tolerance",
                             o["steady_pos_worst_window_mean_rel_dev"], "<=", tol, "1"))
         claims.append(Claim(f"limit {fl:g} mN·m: steady - contact torque within tolerance",

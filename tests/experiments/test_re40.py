@@ -108,10 +108,10 @@ def test_hybrid_steady_contact_torque_within_two_percent(hybrid_short):
     assert m["steady_neg_worst_window_mean_rel_dev"] <= 0.02
     # instantaneously the torque stays within the observer's one-count band of the limit
     band = RE40.inertia_kgm2 * COUNT * sc.observer.cutoff_rad_s ** 2
-    assert m["steady_pos_max_rel_dev"] * sc.force_limit_nm <= 2 * band
-    assert m["steady_neg_max_rel_dev"] * sc.force_limit_nm <= 2 * band
+    assert m["steady_pos_max_rel_dev"] * sc.force_limit <= 2 * band
+    assert m["steady_neg_max_rel_dev"] * sc.force_limit <= 2 * band
     # no crash anywhere in the run: the torque never far beyond the limit
-    assert np.max(np.abs(d["f_true"])) <= 1.10 * sc.force_limit_nm
+    assert np.max(np.abs(d["f_true"])) <= 1.10 * sc.force_limit
 
 
 def test_hybrid_limit_is_not_an_actuator_clamp(hybrid_short):
