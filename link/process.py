@@ -148,7 +148,9 @@ def _operator_setup(sc, args):
             pass
     op = LiveOperator(_Deferred(), lo, hi, DEFAULT_SPEED_RAD_S if speed is None else speed, force_limit=limit,
                       wall=wall)
-    return sc, OperatorServer(op, host, port)
+    # the page's threads above the loop unless the side runs without real-time scheduling (teleop/operator.py)
+    from teleop.operator import PRIORITY
+    return sc, OperatorServer(op, host, port, priority=None if args.no_realtime else PRIORITY)
 
 
 def _operator_bind(srv, side, dt) -> None:
@@ -324,6 +326,9 @@ def _run(role, build_side, scenario_cls, args) -> int:
         print(f"teleop-{role}: operator page: {operator.url} (a slider for the hand, range "
               f"{operator.operator.lo:g}..{operator.operator.hi:g} rad, at most {operator.operator.speed:g} rad/s)",
               flush=True)
+        time.sleep(0.05)          # its threads have set their priority (or said why not)
+        for w in operator.warnings:
+            print(f"teleop-{role}: warning: {w}", file=sys.stderr)
     if not args.no_realtime:
         for w in realtime_setup(priority=LOOP_PRIORITY, cpu=plan.loop):
             print(f"teleop-{role}: warning: {w}", file=sys.stderr)

@@ -19,8 +19,13 @@ HOST:PORT``, ``teleop demo --operator web``):
   into ``[lo, hi]``; answers ``{"target_rad": ...}``, or status 400 with ``{"error": "..."}`` naming the
   problem (not JSON, not a number, not finite, no such key).
 
-Nothing here is on the real-time path: the threads run at the process's normal priority (made before the
-loop raises its own), and the loop never waits for them.
+The loop never waits for these threads, but they share Python's interpreter lock with it: a thread preempted
+while it holds the lock stalls the loop until it runs again. Measured beside the load harness (3x, a viewer,
+the browser): with the threads at normal priority the master spent 21.8 s of a 22.5 s run in its overload
+safe state (11.9 % of ticks missed) and the slave never followed the slider. So (unless the side runs with
+``--no-realtime``) both threads run under SCHED_FIFO ``priority`` (81: above the loops, below the e-stop's
+90), where nothing on the machine preempts them while they hold the lock, and their work is bounded: one
+request at a time, at most one per ``MIN_REQUEST_S``, a 10 ms anchor step of a few microseconds.
 """
 
 from __future__ import annotations
@@ -29,7 +34,7 @@ import json
 import math
 import threading
 import time
-from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
+from http.server import BaseHTTPRequestHandler, HTTPServer
 from typing import Callable
 
 from common.params import ConfigError
@@ -38,6 +43,24 @@ from common.params import ConfigError
 STEP_S = 0.01
 #: the default: the demo scenario's slave velocity limit (2 rad/s) halved, so the slave keeps up
 DEFAULT_SPEED_RAD_S = 1.0
+#: SCHED_FIFO priority of the page's threads: above the control loops (80), below the e-stop (90); see above
+PRIORITY = 81
+#: the server answers at most one request per this long (s): a page polls at 20 Hz; a flood cannot hold the
+#: interpreter lock for longer than a request's own handling
+MIN_REQUEST_S = 0.01
+
+
+def _realtime_thread(priority: int | None) -> str | None:
+    """The calling thread under SCHED_FIFO ``priority`` (None: leave it); a warning when not permitted."""
+    if priority is None:
+        return None
+    import os
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+        return None
+    except (AttributeError, OSError) as e:
+        return (f"operator page: cannot run its threads at SCHED_FIFO {priority} "
+                f"({getattr(e, 'strerror', None) or e}): under load it may stall the loop")
 
 
 def parse_host_port(text: str, flag: str = "--operator-http") -> tuple[str, int]:
@@ -83,6 +106,8 @@ class LiveOperator:
         self._stop = threading.Event()
         self._clock = clock or time.monotonic
         self._thread: threading.Thread | None = None
+        self.priority: int | None = None
+        self.warnings: list[str] = []
 
     def set_target(self, x: float) -> float:
         x = float(x)
@@ -113,6 +138,9 @@ class LiveOperator:
 
     def start(self) -> None:
         def loop():
+            w = _realtime_thread(self.priority)
+            if w:
+                self.warnings.append(w)
             last = self._clock()
             while not self._stop.wait(STEP_S):
                 now = self._clock()
@@ -145,18 +173,28 @@ class LiveOperator:
 class OperatorServer:
     """The page and its API for a :class:`LiveOperator` on ``host:port`` (port 0: any free one; ``url``)."""
 
-    def __init__(self, operator: LiveOperator, host: str = "127.0.0.1", port: int = 8090):
+    def __init__(self, operator: LiveOperator, host: str = "127.0.0.1", port: int = 8090,
+                 priority: int | None = None):
         self.operator = operator
+        self.priority = operator.priority = priority
         handler = _handler(operator)
         try:
-            self.httpd = ThreadingHTTPServer((host, port), handler)
+            self.httpd = HTTPServer((host, port), handler)      # one request at a time (module docstring)
         except OSError as e:
             raise ConfigError(f"--operator-http {host}:{port}: cannot listen there: {e.strerror or e}") from None
-        self.httpd.daemon_threads = True
         self.host, self.port = host, self.httpd.server_address[1]
         self.url = f"http://{host}:{self.port}/"
-        self._thread = threading.Thread(target=self.httpd.serve_forever, kwargs={"poll_interval": 0.2},
-                                        name="operator-http", daemon=True)
+
+        def serve():
+            w = _realtime_thread(self.priority)
+            if w:
+                operator.warnings.append(w)
+            self.httpd.serve_forever(poll_interval=0.2)
+        self._thread = threading.Thread(target=serve, name="operator-http", daemon=True)
+
+    @property
+    def warnings(self) -> list[str]:
+        return self.operator.warnings
 
     def start(self) -> None:
         self.operator.start()
@@ -169,11 +207,22 @@ class OperatorServer:
 
 
 def _handler(op: LiveOperator):
+    last = [0.0]
+
     class Handler(BaseHTTPRequestHandler):
         server_version = "teleop-operator"
 
         def log_message(self, fmt, *args):      # no line per request on the side's console
             pass
+
+        def handle_one_request(self):
+            wait = MIN_REQUEST_S - (time.monotonic() - last[0])
+            if wait > 0:
+                time.sleep(wait)                # releases the interpreter lock: the loop runs meanwhile
+            try:
+                super().handle_one_request()
+            finally:
+                last[0] = time.monotonic()
 
         def _send(self, code: int, body: bytes, ctype: str) -> None:
             self.send_response(code)
