@@ -75,16 +75,17 @@ class UsageError(Exception):
 
 
 # ----------------------------------------------------------------------------------------------- priority
-def raise_priority(priority: int = PRIORITY) -> str | None:
+def raise_priority(priority: int = PRIORITY,
+                   cost: str = "the stop competes with every other process for the CPU the control loops "
+                               "leave, and a loaded machine can delay it") -> str | None:
     """Put the calling thread under SCHED_FIFO ``priority`` (Linux: ``sched_setscheduler(0)`` is per thread;
-    threads it starts inherit it). None when done, else a warning saying why not and what it costs."""
+    threads it starts inherit it). None when done, else a warning saying why not and what it costs (``cost``)."""
     try:
         os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
         return None
     except (AttributeError, OSError) as e:
         why = getattr(e, "strerror", None) or str(e) or type(e).__name__
-        return (f"cannot run at SCHED_FIFO {priority} ({why}): the stop competes with every other process for "
-                f"the CPU the control loops leave, and a loaded machine can delay it; run it as root, with "
+        return (f"cannot run at SCHED_FIFO {priority} ({why}): {cost}; run it as root, with "
                 f"CAP_SYS_NICE, or with an rtprio limit of at least {priority} (limits.conf / ulimit -r)")
 
 

@@ -54,13 +54,8 @@ def _realtime_thread(priority: int | None) -> str | None:
     """The calling thread under SCHED_FIFO ``priority`` (None: leave it); a warning when not permitted."""
     if priority is None:
         return None
-    import os
-    try:
-        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
-        return None
-    except (AttributeError, OSError) as e:
-        return (f"operator page: cannot run its threads at SCHED_FIFO {priority} "
-                f"({getattr(e, 'strerror', None) or e}): under load it may stall the loop")
+    from teleop.estop import raise_priority
+    return raise_priority(priority, "the operator page's threads may then stall the master's loop under load")
 
 
 def parse_host_port(text: str, flag: str = "--operator-http") -> tuple[str, int]:

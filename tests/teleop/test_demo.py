@@ -70,6 +70,20 @@ def test_recordings_verify_and_hold_both_sides(demo):
     assert "/master/position/true" in text and "/slave/force/true" in text
 
 
+def test_recordings_are_thinned_for_viewing(demo):
+    """Rerun gets each channel thinned to within 1e-4 of its range (common/runtime/simplify.py): 0.44-0.51 MB/s
+    per side measured in a 15 s demo, 2.7 MB/s before. A generous bound here (the figure goes to docs): under
+    1.2 MB/s per side of the run, with every row the sender handled thinned (points < values offered)."""
+    _, out = demo
+    for role in ("master", "slave"):
+        s = json.loads((out / role / "summary.json").read_text())
+        size = sum(Path(f).stat().st_size for f in s["rerun"]["files"])
+        seconds = s["ticks_run"] * 1e-4
+        assert size / seconds < 1.2e6, (role, size, seconds)
+        t = s["rerun"]["telemetry"]
+        assert 0 < t["rerun_points_sent"] < 0.5 * t["rerun_values_offered"], t
+
+
 def test_no_process_left_behind(demo):
     _, out = demo
     pids = [json.loads((out / r / "summary.json").read_text())["pid"] for r in ("master", "slave")]

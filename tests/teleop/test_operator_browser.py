@@ -26,12 +26,8 @@ ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__)
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))   # browser.py
 from browser import headless_chrome, require_browser  # noqa: E402
 
-
-def _free_port() -> int:
-    import socket
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+sys.path.insert(0, os.path.join(ROOT, "tests", "link"))   # proc_helpers
+from proc_helpers import free_port as _free_port  # noqa: E402
 
 
 def _shown(driver, el: str) -> float | None:
