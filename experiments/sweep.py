@@ -402,10 +402,14 @@ def _init_worker(base: BilateralScenario) -> None:
 
 
 def _run_point(task: tuple) -> tuple[int, dict, dict]:
-    """One grid point ``(index, arch, delay_ms, loss, case, seed)`` -> ``(index, record, units)``; never raises
-    for a failing run."""
+    """:func:`run_point` on the base scenario this worker was started with."""
+    return run_point(_base, task)
+
+
+def run_point(base: BilateralScenario, task: tuple) -> tuple[int, dict, dict]:
+    """One grid point ``(index, arch, delay_ms, loss, case, seed)`` of ``base`` -> ``(index, record, units)``;
+    never raises for a failing run.  What a local worker and a cluster worker both run."""
     i, arch, delay, loss, case, seed = task
-    base = _base
     t0 = time.perf_counter()
     units: dict = {}
     rec: dict[str, Any] = {}
@@ -510,7 +514,7 @@ def default_workers() -> int:
         return max(1, os.cpu_count() or 1)
 
 
-def _failed(msg: str) -> dict:
+def failed_record(msg: str) -> dict:
     return {"stable": False, "error": msg, "wall_time_s": None}
 
 
@@ -545,9 +549,10 @@ def _kill(ex: _cf.ProcessPoolExecutor | None) -> None:
 
 def _execute(base: BilateralScenario, tasks: list[tuple], ex: _cf.ProcessPoolExecutor | None,
              progress: Progress, out: dict[int, tuple[dict, dict]] | None = None,
-             journal: "Journal | None" = None) -> dict[int, tuple[dict, dict]]:
+             journal: "Journal | None" = None, cluster=None) -> dict[int, tuple[dict, dict]]:
     """Run the tasks into ``out`` (``index -> (record, units)``, filled as runs finish, so that a caller
-    interrupted by Ctrl-C still holds the finished ones), each also appended to ``journal``."""
+    interrupted by Ctrl-C still holds the finished ones), each also appended to ``journal``; on ``cluster``'s
+    workers when given (:class:`experiments.cluster.Cluster`), else on ``ex``'s, else in this process."""
     out = {} if out is None else out
 
     def done(task: tuple, rec: dict, units: dict) -> None:
@@ -556,6 +561,9 @@ def _execute(base: BilateralScenario, tasks: list[tuple], ex: _cf.ProcessPoolExe
             journal.append(task, rec, units)
         progress.update()
 
+    if cluster is not None:
+        cluster.run(base, tasks, done)
+        return out
     if ex is None:
         global _base
         saved, _base = _base, base
@@ -571,7 +579,7 @@ def _execute(base: BilateralScenario, tasks: list[tuple], ex: _cf.ProcessPoolExe
         try:
             _, rec, units = fut.result()
         except Exception as e:  # noqa: BLE001 -- a dead worker (BrokenProcessPool) or a pickling error
-            rec, units = _failed(f"{type(e).__name__}: {e}".strip()), {}
+            rec, units = failed_record(f"{type(e).__name__}: {e}".strip()), {}
         done(futs[fut], rec, units)
     return out
 
@@ -720,7 +728,7 @@ def run_sweep(base: BilateralScenario, archs: Sequence[str] = DEFAULT_ARCHS,
               delays_ms: Sequence[float] = DEFAULT_DELAYS_MS, losses: Sequence[float] = DEFAULT_LOSSES,
               workers: int | None = None, out_dir: str | os.PathLike | None = None,
               progress: bool = True, *, plots: bool | str = True,
-              vary: Sequence[tuple[str, Sequence[str]]] = (),
+              vary: Sequence[tuple[str, Sequence[str]]] = (), cluster: str | None = None,
               _done: dict[int, tuple[dict, dict]] | None = None) -> list[dict]:
     """Run the grid and return one JSON-ready record per distinct point, in grid order (arch, then delay,
     then loss, then the ``vary`` cases: :func:`parse_vary`).  With ``out_dir`` the run folder is written too
@@ -733,6 +741,10 @@ def run_sweep(base: BilateralScenario, archs: Sequence[str] = DEFAULT_ARCHS,
     while running is recorded, never raised.  Ctrl-C (KeyboardInterrupt) stops the workers, writes the
     finished runs into the folder (``sweep.json`` says ``interrupted``) and raises :class:`SweepInterrupted`;
     :func:`resume_sweep` goes on from there.
+
+    ``cluster``: the address of a Dask scheduler (:mod:`experiments.cluster`); the runs then go to its
+    workers (``workers`` is ignored) and give the same records as the local pool; this process keeps the
+    journal and writes the folder.
     """
     if workers is None:
         workers = default_workers()
@@ -756,12 +768,26 @@ def run_sweep(base: BilateralScenario, archs: Sequence[str] = DEFAULT_ARCHS,
     tasks = [(i, a, d, x, c, s) for i, (a, d, x, c, s) in enumerate(pts) if i not in results]
     info: dict[str, Any] = {}
     started = _dt.datetime.now().astimezone()
+    ex = None
+    cl = None
+    if cluster is not None and tasks:
+        from experiments.cluster import connect
+
+        try:
+            cl = connect(cluster, stream=sys.stderr if progress else None)
+        except BaseException:
+            if journal is not None:
+                journal.close()
+            raise
+        info["start_method"] = f"cluster {cl.address}"
+        info["cluster"] = cl.describe()
+        workers = int(info["cluster"]["slots"])
     bar = Progress(len(tasks), enabled=progress)
     t0 = time.perf_counter()
-    ex = None
     try:
-        ex = _pool(base, workers, len(tasks), info)
-        _execute(base, tasks, ex, bar, results, journal)
+        if cl is None:
+            ex = _pool(base, workers, len(tasks), info)
+        _execute(base, tasks, ex, bar, results, journal, cluster=cl)
     except KeyboardInterrupt:
         _kill(ex)
         bar.close()
@@ -779,6 +805,8 @@ def run_sweep(base: BilateralScenario, archs: Sequence[str] = DEFAULT_ARCHS,
     finally:
         if journal is not None:
             journal.close()
+        if cl is not None:
+            cl.close()
     try:
         elapsed = time.perf_counter() - t0
         recs, units, metric_keys = _records(base, pts, results)
@@ -806,6 +834,7 @@ def _meta(pts: list[tuple], vary: Sequence[tuple[str, Sequence[str]]], recs: lis
         "n_failed": sum(1 for r in recs if r.get("error")),
         "workers": max(1, min(workers, n_tasks)),
         "start_method": info.get("start_method"),
+        **({"cluster": info["cluster"]} if "cluster" in info else {}),
         "base_seed": base.seed,
         "seed_rule": "seed = int.from_bytes(blake2b(f'{base_seed}|{arch}|{float(delay_ms)!r}|"
                      "{float(loss)!r}' + ''.join(f'|{key}={value text}' for each --vary key), "
@@ -823,7 +852,7 @@ def _meta(pts: list[tuple], vary: Sequence[tuple[str, Sequence[str]]], recs: lis
 
 
 def resume_sweep(out_dir: str | os.PathLike, workers: int | None = None, progress: bool = True, *,
-                 plots: bool | str = True) -> tuple[list[dict], list[str]]:
+                 plots: bool | str = True, cluster: str | None = None) -> tuple[list[dict], list[str]]:
     """Go on with the sweep in ``out_dir`` (interrupted, killed, or complete: then nothing runs again): its
     plan's grid, its base scenario, the runs of its ``runs.jsonl`` kept and the others run.  The records
     equal an uninterrupted sweep's (seeds are per point), apart from ``wall_time_s``.  Returns the records
@@ -831,7 +860,7 @@ def resume_sweep(out_dir: str | os.PathLike, workers: int | None = None, progres
     base, plan, done, warnings = read_resume(Path(out_dir))
     vary = [(str(k), tuple(str(v) for v in vals)) for k, vals in plan.get("vary", [])]
     recs = run_sweep(base, plan["archs"], plan["delays_ms"], plan["losses"], workers=workers, out_dir=out_dir,
-                     progress=progress, plots=plots, vary=vary, _done=done)
+                     progress=progress, plots=plots, vary=vary, cluster=cluster, _done=done)
     return recs, warnings
 
 

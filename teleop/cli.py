@@ -369,8 +369,7 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
     for x in losses:
         if not 0.0 <= x <= 1.0:
             raise ConfigError(f"--loss: {x:g} is not a probability in [0, 1]")
-    if args.workers is not None and args.workers < 1:
-        raise ConfigError(f"--workers: must be >= 1, got {args.workers}")
+    _check_workers_cluster(args)
     base = BilateralScenario()
     if args.scenario is not None:
         data = load_toml(args.scenario)
@@ -389,10 +388,22 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
     out = _prepare_out_dir(args.out, "sweep")
     try:
         recs = sweep.run_sweep(base, archs, delays, losses, workers=args.workers, out_dir=out,
-                               progress=not args.no_progress, vary=vary, plots=args.plots)
+                               progress=not args.no_progress, vary=vary, plots=args.plots,
+                               cluster=args.cluster)
     except sweep.SweepInterrupted as e:
         return _sweep_interrupted(e)
     return _sweep_done(recs, out, base.duration_s)
+
+
+def _check_workers_cluster(args: argparse.Namespace) -> None:
+    if args.workers is not None and args.workers < 1:
+        raise ConfigError(f"--workers: must be >= 1, got {args.workers}")
+    if args.cluster is not None:
+        if args.workers is not None:
+            raise ConfigError("--workers and --cluster: the cluster's workers run the sweep; drop --workers")
+        from experiments.cluster import normalise_address
+
+        args.cluster = normalise_address(args.cluster)   # a bad address fails before the run folder is made
 
 
 def _sweep_interrupted(e) -> int:
@@ -418,7 +429,8 @@ def _sweep_done(recs: list, out, duration_s: float) -> int:
 
 
 def _resume_sweep(args: argparse.Namespace) -> int:
-    """--resume DIR: the grid and scenario come from DIR; only --workers and --no-progress may be given."""
+    """--resume DIR: the grid and scenario come from DIR; only --workers or --cluster, --plots and
+    --no-progress may be given."""
     from pathlib import Path
 
     from experiments import sweep
@@ -431,12 +443,11 @@ def _resume_sweep(args: argparse.Namespace) -> int:
     if given:
         raise ConfigError(f"--resume DIR takes the grid and the scenario from DIR ({sweep.PLAN_FILE}, "
                           f"scenario.toml); drop {', '.join(given)}")
-    if args.workers is not None and args.workers < 1:
-        raise ConfigError(f"--workers: must be >= 1, got {args.workers}")
+    _check_workers_cluster(args)
     out = Path(args.resume)
     try:
         recs, warnings = sweep.resume_sweep(out, workers=args.workers, progress=not args.no_progress,
-                                            plots=args.plots)
+                                            plots=args.plots, cluster=args.cluster)
     except sweep.SweepInterrupted as e:
         return _sweep_interrupted(e)
     for w in warnings:
@@ -463,6 +474,11 @@ goes on with the same grid, scenario and seeds (from DIR/sweep-plan.json and sce
 finished runs and gives the same results.json as an uninterrupted sweep (apart from wall_time_s). It
 also goes on after a killed or crashed sweep.
 
+--cluster ADDRESS sends the runs to the workers of a Dask scheduler (pip install -e ".[cluster]"; start
+one with 'dask scheduler' and, on each machine with this checkout installed, 'dask worker ADDRESS
+--nthreads 1'). Every worker's sources and versions are checked first; the results are those of the
+local pool for the same seeds (docs/sweep.md).
+
 exit status: 0 the sweep ran (whatever the runs gave), 2 usage or configuration error, 130 interrupted
 
 examples:
@@ -471,6 +487,7 @@ examples:
   teleop sweep --arch a,c --delay-ms 0,100 --loss 0 --vary master.hand.stiffness=0.05,0.5,2
   teleop sweep --arch b --delay-ms 20 --loss 0 --vary miss.fraction=0,0.1,0.3 --vary miss.run_ms=0.1,5
   teleop sweep --resume runs/sweep1
+  teleop sweep --arch a,b,c --delay-ms 0,100,500 --loss 0,0.3 --cluster tcp://10.0.0.5:8786
   teleop sweep --keys"""
 
 
@@ -517,6 +534,9 @@ def _add_sweep(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--workers", metavar="N", type=int, default=None,
                    help="worker processes; 1 runs in this process. Default: the number of CPUs "
                         f"({_cpus()})")
+    p.add_argument("--cluster", metavar="ADDRESS", default=None,
+                   help="run on a Dask cluster: the scheduler's address (tcp://HOST:PORT or HOST:PORT); "
+                        "needs the 'cluster' extra. Default: worker processes on this machine")
     p.add_argument("--out", metavar="DIR", default=None,
                    help="run folder to write (created if missing; existing files are overwritten). "
                         "Default: runs/sweep-YYYYmmdd-HHMMSS in the current directory")
@@ -528,8 +548,8 @@ def _add_sweep(sub: argparse._SubParsersAction) -> None:
                         "none. Default: key")
     p.add_argument("--resume", metavar="DIR", default=None,
                    help="go on with the sweep in DIR (interrupted by Ctrl-C, killed or crashed): its grid, "
-                        "scenario and seeds, the runs in DIR/runs.jsonl kept. Only --workers and "
-                        "--no-progress may be given with it")
+                        "scenario and seeds, the runs in DIR/runs.jsonl kept. Only --workers or --cluster, "
+                        "--plots and --no-progress may be given with it")
     p.add_argument("--keys", action="store_true",
                    help="print the key reference of the sweep's scenario (BilateralScenario) and exit")
     p.set_defaults(func=_cmd_sweep)
