@@ -105,12 +105,14 @@ def miss_pattern(n_ticks: int, fraction: float, run_ticks: tuple[int, int] = (1,
     return miss
 
 
-def node_pair(sc: BilateralScenario):
+def node_pair(sc: BilateralScenario, devices: bool = False):
     """What a lockstep driver of two nodes needs, built as the processes build it: ``(n_ticks, down,
     new_master, new_slave)``. ``down[role]``: the ``[start, end)`` ticks of that side's ``kill_*`` faults;
     ``new_master(transport)`` / ``new_slave(transport)``: a fresh side and its node on ``transport`` (inline
     link placement, the processes' link seeds: slave ``2 seed``, master ``2 seed + 1``). Shared by
-    :func:`run_nodes` and :func:`experiments.fused.run_nodes_fused`."""
+    :func:`run_nodes` and :func:`experiments.fused.run_nodes_fused`. ``devices``: each side drives its plant
+    through the device boundary (:class:`common.device.DeviceSide` over a :class:`common.device.SimulatedDevice`),
+    as a side with a real device would."""
     import dataclasses
 
     from link.node import Node
@@ -123,19 +125,32 @@ def node_pair(sc: BilateralScenario):
         if f.kind in ("kill_master", "kill_slave"):
             down[f.kind[5:]].append((int(round(f.at_s / dt)), int(round((f.at_s + f.duration_s) / dt))))
 
+    def master_side():
+        return MasterSide(sc.master, sc.arch, dt, sc.beta, task_law(sc, 0) if sc.arch == "c" else None)
+
+    def slave_side():
+        return SlaveSide(sc.slave, sc.arch, dt, sc.alpha, task_law(sc, 1) if sc.arch == "c" else None)
+
+    def through_device(build):
+        if not devices:
+            return build()
+        from common.device import DeviceSide, SimulatedDevice
+
+        return DeviceSide(build(), SimulatedDevice(build()))
+
     def new_master(tr):
-        side = MasterSide(sc.master, sc.arch, dt, sc.beta, task_law(sc, 0) if sc.arch == "c" else None)
+        side = through_device(master_side)
         return side, Node("master", side, node_p, tr, dt, link_in=sc.link_params("to_master"), seed=2 * sc.seed + 1)
 
     def new_slave(tr):
-        side = SlaveSide(sc.slave, sc.arch, dt, sc.alpha, task_law(sc, 1) if sc.arch == "c" else None)
+        side = through_device(slave_side)
         return side, Node("slave", side, node_p, tr, dt, link_in=sc.link_params("to_slave"), seed=2 * sc.seed)
 
     return n, down, new_master, new_slave
 
 
 def run_nodes(sc: BilateralScenario, miss_master: np.ndarray | None = None,
-              miss_slave: np.ndarray | None = None) -> dict[str, np.ndarray]:
+              miss_slave: np.ndarray | None = None, devices: bool = False) -> dict[str, np.ndarray]:
     """Run the scenario through two :class:`link.node.Node` loops (the processes' runtime) in lockstep.
 
     Each tick both nodes step (read through their inline link, watchdog, law, write); the frames each one
@@ -158,9 +173,12 @@ def run_nodes(sc: BilateralScenario, miss_master: np.ndarray | None = None,
     the held command, the drive's watchdog and the node's overload supervisor act; nothing read or sent).
     ``overload_m`` / ``overload_s`` record 1 while that node is in its overload safe state, ``trip_m`` /
     ``trip_s`` 1 from the tick that side's drive tripped (:func:`trip_trace`).
+
+    ``devices``: both sides drive their plants through the device boundary (:func:`node_pair`); the records are
+    then the simulated devices' truth.
     """
     dt = sc.dt_s
-    n, down, new_master, new_slave = node_pair(sc)
+    n, down, new_master, new_slave = node_pair(sc, devices)
     tm, ts = _Loopback(), _Loopback()
     m, nm = new_master(tm)
     s, ns = new_slave(ts)

@@ -89,6 +89,11 @@ def build_parser(role: str) -> argparse.ArgumentParser:
                         "(default endpoint then tls/127.0.0.1:7447). See docs/security.md")
     p.add_argument("--session", default="default", help="session name in the key expressions (default: default)")
     p.add_argument("--duration-s", type=float, default=None, help="run time in s (default: the scenario's)")
+    p.add_argument("--device", metavar="SPEC", default=None,
+                   help="drive this side's device through the device boundary (common/device.py, "
+                        "docs/device.md): 'simulated' (the side's own plant behind it), MODULE:CALLABLE or "
+                        "FILE.py:CALLABLE (CALLABLE(side) returns the device: a real one's driver). "
+                        "Default: the plant simulated inside the side's step")
     p.add_argument("--out", metavar="DIR", default=None, help=f"run folder (default: runs/{role}-TIMESTAMP)")
     p.add_argument("--rerun", default="save", metavar="MODE",
                    help="spawn | connect[=URL] | save[=FILE] | off (default: save into the run folder)")
@@ -259,11 +264,22 @@ def _run(role, build_side, scenario_cls, args) -> int:
     for ep in listen:
         check_listen_endpoint(ep)
     sc, operator = _operator_setup(sc, args) if role == "master" else (sc, None)   # binds its port
+    side = build_side(sc)
+    if args.device is not None:       # a driver that cannot be loaded is an input error too
+        from common.device import DeviceSide, load_device
+
+        try:
+            side = DeviceSide(side, load_device(args.device, side))
+        except ConfigError:
+            if operator is not None:
+                operator.close()
+            raise
     # every input is checked: only now is anything created
     out.mkdir(parents=True, exist_ok=True)
     for w in warnings:
         print(f"teleop-{role}: warning: {w}", file=sys.stderr)
-    side = build_side(sc)
+    if args.device is not None:
+        print(f"teleop-{role}: device: {side.device.name}", file=sys.stderr, flush=True)
     _warm_process_paths(side)
     dt = sc.dt_s
     if operator is not None:
@@ -456,6 +472,8 @@ def _run(role, build_side, scenario_cls, args) -> int:
             op = operator.operator
             summary["operator"] = {"url": operator.url, "targets_set": op.targets_set, "range_rad": [op.lo, op.hi],
                                    "speed_rad_s": op.speed, "last_target_rad": op.target}
+        if hasattr(side, "device"):
+            summary["device"] = side.summary()
         summary["faults"] = run_faults(summary, dt)
         if recs:
             np.savez(out / "records.npz", **recs)
@@ -476,6 +494,11 @@ def _run(role, build_side, scenario_cls, args) -> int:
               f"messages; summary: {out / 'summary.json'}", flush=True)
         for f in summary["faults"]:
             print(f"teleop-{role}: fault: {f}", file=sys.stderr, flush=True)
+        dev = summary.get("device")
+        if dev and (dev["bad_readings"] or dev["bad_writes"]):
+            print(f"teleop-{role}: warning: device: {dev['bad_readings']} bad readings and {dev['bad_writes']} "
+                  f"failed writes (those ticks braked); the first: {dev['first_fault']}", file=sys.stderr,
+                  flush=True)
         for w in tstats.get("warnings", []):
             print(f"teleop-{role}: warning: telemetry: {w}", file=sys.stderr)
         if tstats.get("rerun_withheld"):

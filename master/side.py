@@ -28,6 +28,7 @@ from common.drive import (DR_P_SIZE, DR_S_SIZE, DR_U_CMD, Drive, drive_acted_k, 
                           drive_resume, drive_stale, drive_trip_output, restart_law_k)
 from common.environment import K_CONSTANT, TR_KIND, TR_OFFSET, pack_trajectory, trajectory_eval
 from common.params import ConfigError
+from common.device import DeviceBoundary
 from common.jit import kernel
 from common.observers import FO_P_SIZE, FO_S_SIZE, ForceObserver, ObserverState, force_observer_step
 from common.plants import P_SIZE, S_SIZE, S_V, S_X, PlantState, dc_motor, plant_step
@@ -41,14 +42,15 @@ ARCH_CODES = {"a": 0, "b": 1, "c": 2}
 #: coupling (the device after the operator lets go) and the release time (s; negative: never)
 (MP_ARCH, MP_DT, MP_ENC_RES, MP_ENC_PHASE, MP_O_PLANT, MP_O_OBS, MP_O_LAW, MP_O_DRIVE, MP_O_HAND, MP_O_HAND_N,
  MP_OS_PLANT, MP_OS_OBS, MP_OS_LAW, MP_OS_LAW_N, MP_OS_DRIVE, MP_O_PLANT_FREE, MP_RELEASE_S, MP_B_V,
- MP_V_A) = range(19)
+ MP_V_A, MP_EXT) = range(20)
 MP_HDR = 20
 #: the velocity estimate behind the virtual damping: the encoder's difference low-passed at this cutoff
 VELOCITY_CUTOFF_HZ = 50.0
 #: S header: the current applied last tick, the last f_hat and x_meas, the sequence number, and the restart
-#: request of :meth:`MasterSide.restart_law` (flag, input); then the component states
-MS_U, MS_F_HAT, MS_X_MEAS, MS_SEQ, MS_RESTART, MS_RESTART_U, MS_V, MS_X_PREV = range(8)
-MS_HDR = 8
+#: request of :meth:`MasterSide.restart_law` (flag, input), the velocity estimate, and an external device's
+#: reading of this tick (position, velocity: common/device.py); then the component states
+MS_U, MS_F_HAT, MS_X_MEAS, MS_SEQ, MS_RESTART, MS_RESTART_U, MS_V, MS_X_PREV, MS_EXT_X, MS_EXT_V = range(10)
+MS_HDR = 10
 
 
 @kernel
@@ -64,6 +66,37 @@ def master_plant_offset(P, t):
     go (``release_s``) the same device free of the hand's spring and damper."""
     r = P[MP_RELEASE_S]
     return int(P[MP_O_PLANT_FREE]) if r >= 0.0 and t >= r else int(P[MP_O_PLANT])
+
+
+@kernel(forceinline=True)
+def master_device_read(P, S):
+    """The device boundary, read (common/device.py): the master's position as its encoder counts it, from the
+    simulated plant, or (``P[MP_EXT]``, a side driven by :class:`common.device.DeviceSide`) the reading the
+    device gave this tick."""
+    if P[MP_EXT] != 0.0:
+        return S[MS_EXT_X]
+    return encoder_count_read(P[MP_ENC_RES], P[MP_ENC_PHASE], S[int(P[MP_OS_PLANT]) + S_X])
+
+
+@kernel(forceinline=True)
+def master_device_velocity(P, S):
+    """The velocity the drive brakes on: the simulated plant's, or the external device's reading."""
+    return S[MS_EXT_V] if P[MP_EXT] != 0.0 else S[int(P[MP_OS_PLANT]) + S_V]
+
+
+@kernel(forceinline=True)
+def master_device_write(P, S, tick, u):
+    """The device boundary, written: the current ``u`` to the simulated plant, which moves against the
+    operator's hand (its intent at this tick's time); returns the current applied. An external device
+    (``P[MP_EXT]``): ``u`` is returned as it is, and :class:`common.device.DeviceSide` writes it to the device
+    and stores what the device applied."""
+    if P[MP_EXT] != 0.0:
+        return u
+    t = tick * P[MP_DT]
+    op, ps = master_plant_offset(P, t), int(P[MP_OS_PLANT])
+    o = int(P[MP_O_HAND])
+    xh, vh = trajectory_eval(P[o:o + int(P[MP_O_HAND_N])], t)
+    return plant_step(P[op:op + P_SIZE], S[ps:ps + S_SIZE], u, 0.0, xh, vh, 0.0, 0.0, 0.0, 0.0)
 
 
 @kernel
@@ -84,19 +117,14 @@ def master_step_kernel(P, S, tick, peer_position, peer_force, peer_age_ticks, ha
 
     ``peer_*``: the newest slave sample (``has_peer`` False before the first); ``peer_age_ticks``: this tick
     minus its send tick."""
-    t = tick * P[MP_DT]
-    op, ps = master_plant_offset(P, t), int(P[MP_OS_PLANT])
-    plant_p, plant_s = P[op:op + P_SIZE], S[ps:ps + S_SIZE]
     o, so = int(P[MP_O_OBS]), int(P[MP_OS_OBS])
     obs_p, obs_s = P[o:o + FO_P_SIZE], S[so:so + FO_S_SIZE]
     o = int(P[MP_OS_DRIVE])
     drive_s = S[o:o + DR_S_SIZE]
     o, nl = int(P[MP_O_LAW]), int(P[MP_OS_LAW])
     law_p, law_s = P[o:], S[nl:nl + int(P[MP_OS_LAW_N])]
-    o = int(P[MP_O_HAND])
-    hand = P[o:o + int(P[MP_O_HAND_N])]
     # read: the encoder, and the observer (3.34)-(3.35) with the current applied over the last tick
-    x_meas = encoder_count_read(P[MP_ENC_RES], P[MP_ENC_PHASE], plant_s[S_X])
+    x_meas = master_device_read(P, S)
     f_hat = force_observer_step(obs_p, obs_s, x_meas, S[MS_U])
     v_meas = master_velocity(P, S, x_meas)
     od = int(P[MP_O_DRIVE])
@@ -122,12 +150,11 @@ def master_step_kernel(P, S, tick, peer_position, peer_force, peer_age_ticks, ha
         fs = peer_force if has_peer else 0.0
         u = master_force_step(law_p, law_s, f_hat, fs, has_u_prev, u_prev, n,      # SMFC (3.32)
                               P[MP_B_V] * v_meas)
-    # write: the current to the plant, which moves against the operator's hand
-    xh, vh = trajectory_eval(hand, t)
+    # write: the current to the device (simulated: the plant, which moves against the operator's hand)
     drive_s[DR_U_CMD] = u
     if tripped:     # the drive's overspeed trip latched: it brakes whatever the law commands
-        u = drive_trip_output(P[od:od + DR_P_SIZE], plant_s[S_V])
-    S[MS_U] = plant_step(plant_p, plant_s, u, 0.0, xh, vh, 0.0, 0.0, 0.0, 0.0)
+        u = drive_trip_output(P[od:od + DR_P_SIZE], master_device_velocity(P, S))
+    S[MS_U] = master_device_write(P, S, tick, u)
     S[MS_F_HAT], S[MS_X_MEAS] = f_hat, x_meas
     S[MS_SEQ] += 1.0
     return x_meas, f_hat, 0
@@ -136,36 +163,33 @@ def master_step_kernel(P, S, tick, peer_position, peer_force, peer_age_ticks, ha
 @kernel
 def master_hold_kernel(P, S, tick, brake):
     """A missed tick (:meth:`MasterSide.hold_step`): sensors keep sampling, the drive holds, brakes or coasts."""
-    op, ps = master_plant_offset(P, tick * P[MP_DT]), int(P[MP_OS_PLANT])
-    plant_p, plant_s = P[op:op + P_SIZE], S[ps:ps + S_SIZE]
     o, so = int(P[MP_O_OBS]), int(P[MP_OS_OBS])
     o2 = int(P[MP_O_DRIVE])
     ds = int(P[MP_OS_DRIVE])
     drive_p, drive_s = P[o2:o2 + DR_P_SIZE], S[ds:ds + DR_S_SIZE]
-    oh = int(P[MP_O_HAND])
-    hand = P[oh:oh + int(P[MP_O_HAND_N])]
-    x_meas = encoder_count_read(P[MP_ENC_RES], P[MP_ENC_PHASE], plant_s[S_X])
+    x_meas = master_device_read(P, S)
     S[MS_X_MEAS] = x_meas
     master_velocity(P, S, x_meas)
     S[MS_F_HAT] = force_observer_step(P[o:o + FO_P_SIZE], S[so:so + FO_S_SIZE], x_meas, S[MS_U])
     tripped = drive_guard(drive_p, drive_s, x_meas, tick)
+    v = master_device_velocity(P, S)
     if brake:
-        u = drive_brake(drive_p, drive_s, plant_s[S_V])
+        u = drive_brake(drive_p, drive_s, v)
     else:
-        u = drive_stale(drive_p, drive_s, plant_s[S_V])
+        u = drive_stale(drive_p, drive_s, v)
     if tripped:
-        u = drive_trip_output(drive_p, plant_s[S_V])
-    xh, vh = trajectory_eval(hand, tick * P[MP_DT])
-    S[MS_U] = plant_step(plant_p, plant_s, u, 0.0, xh, vh, 0.0, 0.0, 0.0, 0.0)
+        u = drive_trip_output(drive_p, v)
+    S[MS_U] = master_device_write(P, S, tick, u)
 
 
 def _view(i, conv=float):
     return property(lambda self: conv(self.S[i]), lambda self, val: self.S.__setitem__(i, val))
 
 
-class MasterSide:
+class MasterSide(DeviceBoundary):
     def __init__(self, p: MasterParams, arch: str, dt_s: float, beta: float = 1.0,
                  task: TaskLaw | None = None):
+        self._args = (p, arch, dt_s, beta, task)     # rebuilt(): the same side afresh
         self.p = p
         self.arch = arch
         self.dt = dt_s
@@ -237,6 +261,25 @@ class MasterSide:
     f_hat = _view(MS_F_HAT)
     x_meas = _view(MS_X_MEAS)
     seq = _view(MS_SEQ, int)
+
+    #: the device boundary (common.device.DeviceBoundary)
+    DEVICE_SLOTS = (MP_EXT, MS_EXT_X, MS_EXT_V, (MS_U,))
+    position_unit = "rad"
+
+    @property
+    def current_limit_a(self) -> float:
+        """The most current the law and the drive command (A): the plant's amplifier limit."""
+        return float(self.p.plant.current_limit_a)
+
+    def device_reading(self) -> tuple[float, float]:
+        """The simulated device read (:class:`common.device.SimulatedDevice`): the encoder's position (rad) and
+        the plant's velocity (rad/s)."""
+        return float(master_device_read(self.P, self.S)), float(master_device_velocity(self.P, self.S))
+
+    def device_apply(self, tick: int, u: float) -> float:
+        """The simulated device written: the current ``u`` (A) to the plant against the hand over one tick;
+        returns the current applied."""
+        return float(master_device_write(self.P, self.S, int(tick), float(u)))
 
     def hand_force_on_device(self, t: float) -> float:
         """True force of the hand on the device (N·m): what the operator pushes with (0 once it let go)."""

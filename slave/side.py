@@ -59,6 +59,7 @@ from common.bilateral import (PeerSample, SideArrays, SlaveHybridLaw, SlavePosit
 from common.drive import (DR_CEIL, DR_CEIL_ON, DR_EMF, DR_P_SIZE, DR_S_SIZE, DR_U_CMD, Drive, drive_acted_k,
                           drive_brake, drive_guard, drive_resume, drive_stale, drive_trip_output, restart_law_k)
 from common.environment import evaluate, pack_trajectory, trajectory_eval
+from common.device import DeviceBoundary
 from common.jit import kernel
 from common.observers import (FO_P_SIZE, FO_S_SIZE, SO_P_SIZE, SO_S_SIZE, ForceObserver, ObserverState,
                               SpeedObserver, SpeedObserverState, force_observer_step, speed_observer_step)
@@ -125,13 +126,13 @@ def _mix_seed(run_seed: int, sensor_seed: int) -> int:
  SP_REF_STEP, SP_REF_DSTEP, SP_ENC_RES, SP_ENC_PHASE,
  SP_O_PLANT, SP_O_OBS, SP_O_SPEED, SP_O_DRIVE, SP_O_WALL, SP_O_WALL_N, SP_O_SG, SP_O_LC, SP_O_MRC, SP_O_LAW,
  SP_OS_PLANT, SP_OS_OBS, SP_OS_SPEED, SP_OS_DRIVE, SP_OS_SG, SP_OS_LC, SP_OS_MRC, SP_OS_LAW,
- SP_OS_LAW_N) = range(33)
+ SP_OS_LAW_N, SP_EXT) = range(34)
 SP_HDR = 34
 #: S header: the input applied last tick (u; PEA: u_in its law's part, u_mr the SMMRC's), the last f_hat and
 #: x_meas, the sequence number, the restart request of :meth:`SlaveSide.restart_law` (flag, input), the speed
 #: observer's last velocity (and whether it is trusted), the limited reference's state and its counter
 (SS_U, SS_U_IN, SS_U_MR, SS_F_HAT, SS_X_MEAS, SS_SEQ, SS_RESTART, SS_RESTART_U, SS_V_HAT, SS_HAS_V_HAT,
- SS_REF_PREV, SS_HAS_REF_PREV, SS_REF_STEP_PREV, SS_REF_LIMITED_TICKS) = range(14)
+ SS_REF_PREV, SS_HAS_REF_PREV, SS_REF_STEP_PREV, SS_REF_LIMITED_TICKS, SS_EXT_X, SS_EXT_V) = range(16)
 SS_HDR = 16
 
 
@@ -153,10 +154,26 @@ def _limited_peer_position(P, S, xm, x_meas):
 
 
 @kernel(forceinline=True)
+def slave_device_read(P, S):
+    """The device boundary, read (common/device.py): the RE-40's position as its encoder counts it and its
+    velocity as its drive sees it (for the drive's braking), from the simulated plant, or (``P[SP_EXT]``, a
+    side driven by :class:`common.device.DeviceSide`) the reading the device gave this tick."""
+    if P[SP_EXT] != 0.0:
+        return S[SS_EXT_X], S[SS_EXT_V]
+    ps = int(P[SP_OS_PLANT])
+    return encoder_count_read(P[SP_ENC_RES], P[SP_ENC_PHASE], S[ps + S_X]), S[ps + S_V]
+
+
+@kernel(forceinline=True)
+def slave_device_velocity(P, S):
+    """The velocity the drive brakes on: the simulated plant's, or the external device's reading."""
+    return S[SS_EXT_V] if P[SP_EXT] != 0.0 else S[int(P[SP_OS_PLANT]) + S_V]
+
+
+@kernel(forceinline=True)
 def _sense_re40(P, S):
     """RE-40: encoder, force observer (3.34)-(3.35), and the speed observer if the device's velocity is capped."""
-    ps = int(P[SP_OS_PLANT])
-    x_meas = encoder_count_read(P[SP_ENC_RES], P[SP_ENC_PHASE], S[ps + S_X])
+    x_meas, _ = slave_device_read(P, S)
     o, so = int(P[SP_O_OBS]), int(P[SP_OS_OBS])
     f_hat = force_observer_step(P[o:o + FO_P_SIZE], S[so:so + FO_S_SIZE], x_meas, S[SS_U])
     if P[SP_HAS_SPEED] != 0.0:
@@ -164,6 +181,17 @@ def _sense_re40(P, S):
         v, ok = speed_observer_step(P[o:o + SO_P_SIZE], S[so:so + SO_S_SIZE], x_meas, S[SS_U], f_hat)
         S[SS_V_HAT], S[SS_HAS_V_HAT] = v, (1.0 if ok else 0.0)
     return x_meas, f_hat
+
+
+@kernel(forceinline=True)
+def slave_device_write(P, S, u, xw, vw):
+    """The device boundary, written: the input to the simulated plant against the wall at ``xw`` (the PEA's
+    amplifier clamps it, then its hysteresis); returns the input applied. An external device
+    (``P[SP_EXT]``): ``u`` is returned as it is, and :class:`common.device.DeviceSide` writes it to the device
+    and stores what the device applied."""
+    if P[SP_EXT] != 0.0:
+        return u
+    return _apply(P, S, u, xw, vw)
 
 
 @kernel(forceinline=True)
@@ -273,8 +301,8 @@ def slave_step_kernel(P, S, tick, peer_position, peer_force, peer_age_ticks, has
         drive_s[DR_CEIL] = (law_p[1] / P[od + DR_EMF]
                             if arch == 1 and mode != MODE_POSITION and P[od + DR_CEIL_ON] != 0.0 else 0.0)
         if tripped:     # the drive's overspeed / travel trip latched: it brakes whatever the law commands
-            u = drive_trip_output(P[od:od + DR_P_SIZE], S[int(P[SP_OS_PLANT]) + S_V])
-        S[SS_U] = _apply(P, S, u, xw, vw)
+            u = drive_trip_output(P[od:od + DR_P_SIZE], slave_device_velocity(P, S))
+        S[SS_U] = slave_device_write(P, S, u, xw, vw)
         S[SS_U_IN] = S[SS_U]
     S[SS_F_HAT], S[SS_X_MEAS] = f_hat, x_meas
     S[SS_SEQ] += 1.0
@@ -293,13 +321,13 @@ def slave_hold_kernel(P, S, tick, brake):
         x_meas, f_hat = _sense_re40(P, S)
         S[SS_X_MEAS], S[SS_F_HAT] = x_meas, f_hat
         tripped = drive_guard(drive_p, drive_s, x_meas, tick)
-    v = S[int(P[SP_OS_PLANT]) + S_V]
+    v = slave_device_velocity(P, S)
     u = drive_brake(drive_p, drive_s, v) if brake else drive_stale(drive_p, drive_s, v)
     if tripped:
         u = drive_trip_output(drive_p, v)
     o = int(P[SP_O_WALL])
     xw, vw = trajectory_eval(P[o:o + int(P[SP_O_WALL_N])], tick * P[SP_DT])
-    S[SS_U] = _apply(P, S, u, xw, vw)
+    S[SS_U] = slave_device_write(P, S, u, xw, vw)
     if pea:
         S[SS_U_IN] = S[SS_U] - S[SS_U_MR]
 
@@ -327,11 +355,12 @@ def _view(i, conv=float):
     return property(lambda self: conv(self.S[i]), lambda self, val: self.S.__setitem__(i, val))
 
 
-class SlaveSide:
+class SlaveSide(DeviceBoundary):
     """``seed`` (PEA only) is mixed into the strain gauge's and load cell's own seeds."""
 
     def __init__(self, p: SlaveParams, arch: str, dt_s: float, alpha: float = 1.0, task: TaskLaw | None = None,
                  seed: int = 0):
+        self._args = (p, arch, dt_s, alpha, task, seed)     # rebuilt(): the same side afresh
         self.p = p
         self.arch = arch
         self.dt = dt_s
@@ -450,6 +479,31 @@ class SlaveSide:
     def ref_prev(self, r: float | None) -> None:
         self.S[SS_HAS_REF_PREV] = 0.0 if r is None else 1.0
         self.S[SS_REF_PREV] = 0.0 if r is None else r
+
+    #: the device boundary (common.device.DeviceBoundary)
+    DEVICE_SLOTS = (SP_EXT, SS_EXT_X, SS_EXT_V, (SS_U, SS_U_IN))
+
+    @property
+    def position_unit(self) -> str:
+        return "m" if self.pea else "rad"
+
+    @property
+    def current_limit_a(self) -> float:
+        """The most current the law and the drive command (A): the RE-40's amplifier limit (PEA: none)."""
+        return float(self.p.plant.current_limit_a) if not self.pea else math.nan
+
+    def device_reading(self) -> tuple[float, float]:
+        """The simulated device read (:class:`common.device.SimulatedDevice`): the encoder's position (rad) and
+        the plant's velocity (rad/s)."""
+        x, v = slave_device_read(self.P, self.S)
+        return float(x), float(v)
+
+    def device_apply(self, tick: int, u: float) -> float:
+        """The simulated device written: the current ``u`` (A) to the plant against the wall over one tick;
+        returns the current applied."""
+        o = int(self.P[SP_O_WALL])
+        xw, vw = trajectory_eval(self.P[o:o + int(self.P[SP_O_WALL_N])], int(tick) * self.P[SP_DT])
+        return float(_apply(self.P, self.S, float(u), xw, vw))
 
     def true_force(self, t: float) -> float:
         """True force on the environment (what the metrics use)."""

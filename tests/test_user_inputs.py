@@ -83,6 +83,9 @@ def _side_cases(prog: str) -> list[dict]:
         _c(f"{prog} zenoh config bad endpoint", prog, ["--zenoh-config", "{in}/wrong_endpoint.json5"] + base,
            "tcp/nohost"),
         _c(f"{prog} session name", prog, ["--session", "a/b"] + base, "session name"),
+        _c(f"{prog} device spec", prog, ["--device", "bogus"] + base, "expected 'simulated', MODULE:CALLABLE"),
+        _c(f"{prog} device module", prog, ["--device", "nosuchmod:make"] + base, "cannot import 'nosuchmod'"),
+        _c(f"{prog} device file", prog, ["--device", "{in}/missing.py:make"] + base, "no file"),
     ]
 
 
