@@ -577,6 +577,7 @@ COMMAND_MODULES: list[str] = [
     "teleop.pki",
     "experiments.faults",
     "teleop.load",
+    "teleop.tune",
 ]
 
 
