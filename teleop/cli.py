@@ -370,17 +370,7 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
         if not 0.0 <= x <= 1.0:
             raise ConfigError(f"--loss: {x:g} is not a probability in [0, 1]")
     _check_workers_cluster(args)
-    base = BilateralScenario()
-    if args.scenario is not None:
-        data = load_toml(args.scenario)
-        try:
-            base = merge(base, data)
-        except ConfigError as e:
-            raise ConfigError(f"{args.scenario}: {e}") from None
-    if args.overrides:
-        base = apply_overrides(base, args.overrides)
-    if args.duration_s is not None:
-        base = apply_overrides(base, [f"duration_s={args.duration_s!r}"])
+    base = base_scenario(args)
     from experiments.framework import _prepare_out_dir
 
     vary = sweep.parse_vary(args.vary)
@@ -393,6 +383,26 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
     except sweep.SweepInterrupted as e:
         return _sweep_interrupted(e)
     return _sweep_done(recs, out, base.duration_s)
+
+
+def base_scenario(args: argparse.Namespace):
+    """The sweep's (and the tune's) base scenario: the default BilateralScenario, then ``--scenario``, then
+    ``--set``, then ``--duration-s``."""
+    from common.config import apply_overrides, load_toml, merge
+    from link.scenario import BilateralScenario
+
+    base = BilateralScenario()
+    if args.scenario is not None:
+        data = load_toml(args.scenario)
+        try:
+            base = merge(base, data)
+        except ConfigError as e:
+            raise ConfigError(f"{args.scenario}: {e}") from None
+    if args.overrides:
+        base = apply_overrides(base, args.overrides)
+    if args.duration_s is not None:
+        base = apply_overrides(base, [f"duration_s={args.duration_s!r}"])
+    return base
 
 
 def _check_workers_cluster(args: argparse.Namespace) -> None:

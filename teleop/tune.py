@@ -64,12 +64,11 @@ def add_command(sub: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from common.config import apply_overrides, load_toml, merge
     from experiments import sweep
     from experiments.framework import _prepare_out_dir
     from experiments.tune import tune
-    from link.scenario import ARCHS, BilateralScenario
-    from teleop.cli import _check_workers_cluster, _csv_list, _display_path, _finite
+    from link.scenario import ARCHS
+    from teleop.cli import _check_workers_cluster, _csv_list, _finite, base_scenario
 
     if args.resume is not None:
         given = [f for f, v in (("--arch", args.arch), ("--param", args.param), ("--vary", args.vary),
@@ -89,16 +88,7 @@ def run(args: argparse.Namespace) -> int:
     if any(not 0.0 <= x <= 1.0 for x in losses):
         raise ConfigError("--loss: losses must be probabilities in [0, 1]")
     _check_workers_cluster(args)
-    base = BilateralScenario()
-    if args.scenario is not None:
-        try:
-            base = merge(base, load_toml(args.scenario))
-        except ConfigError as e:
-            raise ConfigError(f"{args.scenario}: {e}") from None
-    if args.overrides:
-        base = apply_overrides(base, args.overrides)
-    if args.duration_s is not None:
-        base = apply_overrides(base, [f"duration_s={args.duration_s!r}"])
+    base = base_scenario(args)
     params = [(k, v) for k, v in sweep.parse_vary(args.param)]
     space = sweep.parse_vary(args.vary)
     out = _prepare_out_dir(args.out, "tune")

@@ -5,8 +5,6 @@ processes of one thread each, on loopback (no mock). The oracle for the cluster'
 (and the in-process runner) on the same grid and seeds: equal apart from ``wall_time_s``.
 """
 
-import contextlib
-import io
 import json
 import os
 import signal
@@ -34,13 +32,6 @@ def strip(recs):
     return [{k: v for k, v in r.items() if k != "wall_time_s"} for r in recs]
 
 
-def _cli(argv):
-    out, err = io.StringIO(), io.StringIO()
-    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
-        code = cli.main(argv)
-    return code, out.getvalue(), err.getvalue()
-
-
 @pytest.fixture(scope="module")
 def local_cluster(tmp_path_factory):
     with cl.LocalCluster(n_workers=2, directory=tmp_path_factory.mktemp("dask")) as c:
@@ -48,12 +39,12 @@ def local_cluster(tmp_path_factory):
 
 
 @pytest.fixture(scope="module")
-def local_pool_results(tmp_path_factory):
+def local_pool_results(tmp_path_factory, run_cli):
     out = tmp_path_factory.mktemp("pool") / "run"
     argv = ["sweep", *GRID, "--workers", "2", "--out", str(out), "--no-progress", "--plots", "none"]
     for s in SHORT:
         argv += ["--set", s]
-    code, _, err = _cli(argv)
+    code, _, err = run_cli(argv)
     assert code == 0, err
     return json.loads((out / "results.json").read_text())
 
@@ -91,13 +82,13 @@ def test_cli_refuses_workers_with_cluster(capsys):
     assert "drop --workers" in capsys.readouterr().err
 
 
-def test_cluster_sweep_equals_the_local_pool(local_cluster, local_pool_results, tmp_path):
+def test_cluster_sweep_equals_the_local_pool(local_cluster, local_pool_results, tmp_path, run_cli):
     out = tmp_path / "run"
     argv = ["sweep", *GRID, "--cluster", local_cluster.address, "--out", str(out), "--no-progress",
             "--plots", "none"]
     for s in SHORT:
         argv += ["--set", s]
-    code, stdout, err = _cli(argv)
+    code, stdout, err = run_cli(argv)
     assert code == 0, err
     recs = json.loads((out / "results.json").read_text())
     assert len(recs) == 24 and all(r["error"] is None for r in recs)
@@ -112,16 +103,16 @@ def test_cluster_sweep_equals_the_local_pool(local_cluster, local_pool_results, 
     assert len((out / sweep.JOURNAL_FILE).read_text().splitlines()) == 24
 
 
-def test_resume_on_the_cluster_goes_on_from_a_killed_local_sweep(local_cluster, local_pool_results, tmp_path):
+def test_resume_on_the_cluster_goes_on_from_a_killed_local_sweep(local_cluster, local_pool_results, tmp_path, run_cli):
     out = tmp_path / "run"
     argv = ["sweep", *GRID, "--workers", "1", "--out", str(out), "--no-progress", "--plots", "none"]
     for s in SHORT:
         argv += ["--set", s]
-    assert _cli(argv)[0] == 0
+    assert run_cli(argv)[0] == 0
     journal = out / sweep.JOURNAL_FILE
     lines = journal.read_text().splitlines()
     journal.write_text("\n".join(lines[:10]) + "\n" + lines[10][:25])     # killed while writing run 11
-    code, stdout, err = _cli(["sweep", "--resume", str(out), "--cluster", local_cluster.address,
+    code, stdout, err = run_cli(["sweep", "--resume", str(out), "--cluster", local_cluster.address,
                               "--no-progress", "--plots", "none"])
     assert code == 0, err
     assert "line 11 is incomplete" in err

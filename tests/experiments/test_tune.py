@@ -5,8 +5,6 @@ The oracle for the ranking is the sweep's own records (each candidate's runs, re
 constructed case whose answer is known from another mechanism: a drive that trips in every run.
 """
 
-import contextlib
-import io
 import json
 
 import pytest
@@ -14,29 +12,21 @@ import pytest
 from common.config import ConfigError, apply_overrides
 from experiments import tune
 from link.scenario import BilateralScenario
-from teleop import cli
 
 SHORT = ["duration_s=0.5", "hold_window_s=[0.3, 0.4]",
          "master.hand.intent.times_s=[0.0, 0.02, 0.25, 0.35, 0.45, 0.5]",
          "master.hand.intent.values=[0.0, 0.0, 1.25, 1.25, 0.0, 0.0]"]
 
 
-def _cli(argv):
-    out, err = io.StringIO(), io.StringIO()
-    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
-        code = cli.main(argv)
-    return code, out.getvalue(), err.getvalue()
-
-
 @pytest.fixture(scope="module")
-def tuned(tmp_path_factory):
+def tuned(tmp_path_factory, run_cli):
     out = tmp_path_factory.mktemp("tune") / "t"
     argv = ["tune", "--arch", "b", "--delay-ms", "0,20", "--loss", "0", "--vary", "master.hand.stiffness=0.2,0.5",
             "--param", "slave.force_limit=0.01,0.05", "--max-peak-ratio", "1.1", "--workers", "2",
             "--out", str(out), "--no-progress"]
     for s in SHORT:
         argv += ["--set", s]
-    code, stdout, err = _cli(argv)
+    code, stdout, err = run_cli(argv)
     assert code == 0, err
     return out, stdout
 
@@ -79,7 +69,7 @@ def test_a_candidate_known_to_fail_everywhere_ranks_last(tmp_path):
     assert doc["why"].startswith("the default stays: 0 failing of 4 runs")
 
 
-def test_resume_scores_the_same(tuned, tmp_path):
+def test_resume_scores_the_same(tuned, tmp_path, run_cli):
     import shutil
 
     out, _ = tuned
@@ -88,7 +78,7 @@ def test_resume_scores_the_same(tuned, tmp_path):
     journal = copy / "sweep" / "runs.jsonl"
     lines = journal.read_text().splitlines()
     journal.write_text("\n".join(lines[:5]) + "\n")                   # as if interrupted after 5 runs
-    code, stdout, err = _cli(["tune", "--resume", str(copy), "--no-progress", "--workers", "1"])
+    code, stdout, err = run_cli(["tune", "--resume", str(copy), "--no-progress", "--workers", "1"])
     assert code == 0, err
     a = json.loads((out / "tune.json").read_text())
     b = json.loads((copy / "tune.json").read_text())
@@ -107,8 +97,8 @@ def test_resume_scores_the_same(tuned, tmp_path):
     (["tune", "--resume", "/nonexistent-tune", "--arch", "b"], "drop --arch"),
     (["tune", "--arch", "b", "--param", "slave.force_limit=0.02", "--max-peak-ratio", "0.5"], "--max-peak-ratio"),
 ])
-def test_bad_input_is_named(argv, msg, tmp_path):
-    code, _, err = _cli(argv + ["--out", str(tmp_path / "o")] if "--resume" not in argv else argv)
+def test_bad_input_is_named(argv, msg, tmp_path, run_cli):
+    code, _, err = run_cli(argv + ["--out", str(tmp_path / "o")] if "--resume" not in argv else argv)
     assert code == 2 and msg in err, err
 
 
