@@ -173,12 +173,12 @@ def master_hold_kernel(P, S, tick, brake):
     S[MS_F_HAT] = force_observer_step(P[o:o + FO_P_SIZE], S[so:so + FO_S_SIZE], x_meas, S[MS_U])
     tripped = drive_guard(drive_p, drive_s, x_meas, tick)
     v = master_device_velocity(P, S)
-    if brake:
+    if tripped:     # latched: dynamic braking, and none of the watchdog's bookkeeping (its counters are its own)
+        u = drive_trip_output(drive_p, v)
+    elif brake:
         u = drive_brake(drive_p, drive_s, v)
     else:
         u = drive_stale(drive_p, drive_s, v)
-    if tripped:
-        u = drive_trip_output(drive_p, v)
     S[MS_U] = master_device_write(P, S, tick, u)
 
 

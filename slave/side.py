@@ -228,6 +228,7 @@ def slave_step_kernel(P, S, tick, peer_position, peer_force, peer_age_ticks, has
     pea = P[SP_PEA] != 0.0
     t = tick * P[SP_DT]
     tripped = False
+    od = int(P[SP_O_DRIVE])
     o, so = int(P[SP_O_WALL]), int(P[SP_OS_DRIVE])
     wall = P[o:o + int(P[SP_O_WALL_N])]
     drive_s = S[so:so + DR_S_SIZE]
@@ -255,9 +256,8 @@ def slave_step_kernel(P, S, tick, peer_position, peer_force, peer_age_ticks, has
         v_cap, r_dot, has_v, v_hat = math.inf, 0.0, False, 0.0
     else:
         x_meas, f_hat = _sense_re40(P, S)
-        od = int(P[SP_O_DRIVE])
         tripped = drive_guard(P[od:od + DR_P_SIZE], drive_s, x_meas, tick)
-        if drive_acted_k(P, int(P[SP_O_DRIVE]), drive_s) and S[SS_RESTART] == 0.0:
+        if drive_acted_k(P, od, drive_s) and S[SS_RESTART] == 0.0:
             slave_restart_law_k(P, S)     # the drive's watchdog acted while the loop was away
         has_v, v_hat = S[SS_HAS_V_HAT] != 0.0, S[SS_V_HAT]
         n = 0   # set below, after the reference (as the law's inputs are formed in this order)
@@ -297,7 +297,6 @@ def slave_step_kernel(P, S, tick, peer_position, peer_force, peer_age_ticks, has
         drive_s[DR_U_CMD] = u
         # the reflex in a force mode: a stall may hold no more than the current that holds the limit at rest
         # (law_p[1]: the force limit; common/drive.py, "held-command ceiling")
-        od = int(P[SP_O_DRIVE])
         drive_s[DR_CEIL] = (law_p[1] / P[od + DR_EMF]
                             if arch == 1 and mode != MODE_POSITION and P[od + DR_CEIL_ON] != 0.0 else 0.0)
         if tripped:     # the drive's overspeed / travel trip latched: it brakes whatever the law commands
@@ -322,9 +321,10 @@ def slave_hold_kernel(P, S, tick, brake):
         S[SS_X_MEAS], S[SS_F_HAT] = x_meas, f_hat
         tripped = drive_guard(drive_p, drive_s, x_meas, tick)
     v = slave_device_velocity(P, S)
-    u = drive_brake(drive_p, drive_s, v) if brake else drive_stale(drive_p, drive_s, v)
-    if tripped:
+    if tripped:     # latched: dynamic braking, and none of the watchdog's bookkeeping (its counters are its own)
         u = drive_trip_output(drive_p, v)
+    else:
+        u = drive_brake(drive_p, drive_s, v) if brake else drive_stale(drive_p, drive_s, v)
     o = int(P[SP_O_WALL])
     xw, vw = trajectory_eval(P[o:o + int(P[SP_O_WALL_N])], tick * P[SP_DT])
     S[SS_U] = slave_device_write(P, S, u, xw, vw)
