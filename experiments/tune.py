@@ -8,7 +8,8 @@ the scenario's own value of each parameter is always added, so the current defau
 candidate is then scored over the whole space, and the candidates are ranked by, in order:
 
 1. the runs that fail: not ``stable`` under the whole-run verdict (experiments/verdict.py), a run that raised,
-   or a peak slave force over ``max_peak_ratio`` (1.1) times the force limit where the architecture has one;
+   or, in the force-hybrid reflex (b), the only architecture with a slave force limit, a peak slave force over
+   ``max_peak_ratio`` (1.1) times that limit;
 2. the worst position tracking error over the space (``max_position_error``, rad): how far the slave strays
    anywhere;
 3. the median RMS tracking error, then the median approach drag (what the operator feels in free motion).
@@ -70,7 +71,7 @@ def _fails(r: dict, ratio: float) -> str | None:
     if not r.get("stable"):
         return "not stable"
     lim, peak = r.get("force_limit"), r.get("peak_slave_force")
-    if lim and peak is not None and peak > ratio * lim:
+    if r.get("arch") == "b" and lim and peak is not None and peak > ratio * lim:
         return f"peak slave force {peak / lim:.2f}x the limit"
     return None
 
@@ -101,8 +102,8 @@ def score(recs: list[dict], param_keys: Sequence[str], space_keys: Sequence[str]
             "median_rms_position_error": _median(r.get("rms_position_error") for r in rs),
             "median_drag_approach": _median(r.get("drag_approach") for r in rs),
             "worst_peak_ratio": max((r["peak_slave_force"] / r["force_limit"] for r in rs
-                                     if r.get("force_limit") and r.get("peak_slave_force") is not None),
-                                    default=None),
+                                     if r.get("arch") == "b" and r.get("force_limit")
+                                     and r.get("peak_slave_force") is not None), default=None),
             "failing_runs": failing,
         })
 
@@ -217,7 +218,8 @@ def report_md(doc: dict) -> str:
     lines = [f"# Tune of architecture {doc['arch']}", "",
              f"{doc['runs']} runs: every candidate over one-way delays {doc['delays_ms']} ms x losses "
              f"{doc['losses']}" + "".join(f" x {s['key']} {s['values']}" for s in doc["space"]) + ".",
-             f"A run fails if it is not stable, raised, or peaked above {doc['max_peak_ratio']:g}x the force limit.",
+             f"A run fails if it is not stable or raised" + (f", or peaked above {doc['max_peak_ratio']:g}x the slave's force "
+                                                            f"limit" if doc["arch"] == "b" else "") + ".",
              "", "**" + doc["why"] + ".**", "",
              "| rank | " + " | ".join(pk) + " | failing | worst position error (mrad) | median RMS (mrad) | "
              "median approach drag (mN·m) | |", "|" + "---|" * (len(pk) + 6)]

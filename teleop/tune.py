@@ -11,9 +11,9 @@ _EPILOG = """\
 The grid is the space (--delay-ms x --loss x every --vary) times the candidates (every combination of the
 --param values; the scenario's own value of each --param is always added). Every run goes through the node
 policy the processes run, as in 'teleop sweep' (same seeds per point, same workers or --cluster). A run fails
-if it is not stable under the whole-run verdict, raised, or peaked above --max-peak-ratio times the slave's
-force limit; candidates are ranked by failing runs, then the worst position error, the median RMS error and
-the median approach drag (experiments/tune.py). Writes DIR/tune.json, DIR/tune.md and DIR/sweep/ (the sweep's
+if it is not stable under the whole-run verdict, raised, or (b, the force-hybrid reflex) peaked above
+--max-peak-ratio times the slave's force limit; candidates are ranked by failing runs, then the worst
+position error, the median RMS error and the median approach drag (experiments/tune.py). Writes DIR/tune.json, DIR/tune.md and DIR/sweep/ (the sweep's
 folder), and prints the ranking and the --set lines of the chosen candidate.
 
 exit status: 0 the search ran (whatever it found), 2 usage or configuration error, 130 interrupted
@@ -50,7 +50,8 @@ def add_command(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--duration-s", metavar="S", type=float, default=None,
                    help="simulated time of each run in s. Default: the scenario's (10 s)")
     p.add_argument("--max-peak-ratio", metavar="R", type=float, default=1.1,
-                   help="a run whose peak slave force exceeds R x its force limit fails. Default: 1.1")
+                   help="architecture b (the only one with a slave force limit): a run whose peak slave force "
+                        "exceeds R x the limit fails. Default: 1.1")
     p.add_argument("--workers", metavar="N", type=int, default=None,
                    help="worker processes. Default: the number of CPUs")
     p.add_argument("--cluster", metavar="ADDRESS", default=None,
