@@ -87,7 +87,10 @@ class DeviceSide:
     device's where it has them (a :class:`SimulatedDevice` has: the truth lives in the device).
     """
 
-    _WORLD = ("state", "contact_force", "hand_force_on_device", "true_force", "place_at")
+    #: what belongs to the device's world, not to the controller: the truth a simulation has, and the simulated
+    #: hand a person at the operator page moves (teleop/operator.py)
+    _WORLD = ("state", "contact_force", "hand_force_on_device", "true_force", "place_at", "hand_anchor",
+              "set_hand_anchor")
 
     class _Measured:
         """``state`` of a device without a simulated truth: its last good reading."""
@@ -147,6 +150,9 @@ class DeviceSide:
                 return DeviceSide._Measured(self)
             if name in ("contact_force", "hand_force_on_device", "true_force"):
                 return lambda t: float(self.side.f_hat)
+            if name in ("hand_anchor", "set_hand_anchor"):
+                raise ConfigError(f"device {self.device.name!r} has no simulated hand to move: the operator page "
+                                  f"(--operator-http) drives a simulated master only (--device simulated or none)")
         return getattr(self.side, name)
 
     def summary(self) -> dict:
@@ -240,6 +246,11 @@ class SimulatedDevice:
 
 
 def load_device(spec: str, side) -> Device:
+    """:func:`device_factory` of ``spec`` called on ``side``."""
+    return device_factory(spec)(side)
+
+
+def device_factory(spec: str):
     """The device ``spec`` names for ``side`` (``teleop-master/-slave --device SPEC``):
 
     * ``simulated``: :class:`SimulatedDevice` over a copy of the side's own plant (the boundary, tried out);
@@ -247,15 +258,16 @@ def load_device(spec: str, side) -> Device:
       the device (it may read the side's parameters: ``side.p``, ``side.dt``, ``side.position_unit``; a
       simulated one builds its plant with ``side.rebuilt()``).
 
-    Raises :class:`ConfigError` naming what is wrong (no such module, file or callable, the callable raised, the
-    result is not a device)."""
+    Returns the callable ``side -> device``, resolved now (the module imported, the file run), so that a spec
+    that names nothing fails before a side is built. Raises :class:`ConfigError` naming what is wrong (no such
+    module, file or callable; when called: the callable raised)."""
     import importlib
     import importlib.util
     from pathlib import Path
 
     spec = str(spec).strip()
     if spec == "simulated":
-        return SimulatedDevice(side.rebuilt())
+        return lambda side: SimulatedDevice(side.rebuilt())
     where, sep, attr = spec.rpartition(":")
     if not sep or not where or not attr.isidentifier():
         raise ConfigError(f"--device {spec!r}: expected 'simulated', MODULE:CALLABLE or FILE.py:CALLABLE")
@@ -277,8 +289,10 @@ def load_device(spec: str, side) -> Device:
     factory = getattr(mod, attr, None)
     if not callable(factory):
         raise ConfigError(f"--device {spec!r}: {where} has no callable {attr!r}")
-    try:
-        dev = factory(side)
-    except Exception as e:  # noqa: BLE001 -- a user's driver: whatever it raised, named
-        raise ConfigError(f"--device {spec!r}: {attr}(side) raised {type(e).__name__}: {e}") from None
-    return dev
+
+    def make(side):
+        try:
+            return factory(side)
+        except Exception as e:  # noqa: BLE001 -- a user's driver: whatever it raised, named
+            raise ConfigError(f"--device {spec!r}: {attr}(side) raised {type(e).__name__}: {e}") from None
+    return make

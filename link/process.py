@@ -263,13 +263,20 @@ def _run(role, build_side, scenario_cls, args) -> int:
         raise ConfigError(f"--wait-peer-s: must be a positive number of seconds, got {args.wait_peer_s!r}")
     for ep in listen:
         check_listen_endpoint(ep)
+    make_device = None
+    if args.device is not None:       # a driver that cannot be loaded is an input error too
+        from common.device import device_factory
+
+        make_device = device_factory(args.device)
     sc, operator = _operator_setup(sc, args) if role == "master" else (sc, None)   # binds its port
     side = build_side(sc)
-    if args.device is not None:       # a driver that cannot be loaded is an input error too
-        from common.device import DeviceSide, load_device
+    if make_device is not None:
+        from common.device import DeviceSide
 
         try:
-            side = DeviceSide(side, load_device(args.device, side))
+            side = DeviceSide(side, make_device(side))
+            if operator is not None:
+                side.hand_anchor          # the page needs a simulated hand: refused now, before anything is made
         except ConfigError:
             if operator is not None:
                 operator.close()

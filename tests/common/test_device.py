@@ -210,3 +210,19 @@ def test_load_device_names_what_is_wrong(tmp_path):
     broken.write_text("import nosuchlib\n")
     with pytest.raises(ConfigError, match=r"broken.py raised ModuleNotFoundError"):
         load_device(f"{broken}:make", side)
+
+
+def test_the_operator_page_moves_the_simulated_hand_and_refuses_a_real_device():
+    """A person at the page moves the hand of the device's world (the simulated plant), not the controller's
+    unused copy; a device without a simulated hand is refused, naming the flag."""
+    from teleop.operator import LiveOperator
+
+    sc = apply_overrides(BilateralScenario(), ["master.hand.intent.kind='constant'"])
+    side = DeviceSide(MasterSide(sc.master, "a", sc.dt_s, sc.beta),
+                      SimulatedDevice(MasterSide(sc.master, "a", sc.dt_s, sc.beta)))
+    op = LiveOperator(side, -1.0, 2.0, speed_rad_s=1.0)
+    op.set_target(0.5)
+    op.advance(10.0)
+    assert side.device.world.hand_anchor == 0.5 and side.side.hand_anchor == 0.0
+    with pytest.raises(ConfigError, match="no simulated hand to move.*--operator-http"):
+        DeviceSide(_master(), Scripted([0.0])).set_hand_anchor(0.1)
