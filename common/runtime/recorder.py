@@ -81,6 +81,13 @@ SEGMENT_S = 30.0
 #: every tick at full precision.
 SIMPLIFY_REL = {"timing/lateness_us": 1e-3}
 SIMPLIFY_REL_DEFAULT = 1e-4
+#: ... and never finer than these, in the channel's unit, where finer is noise to a person (the tick log keeps
+#: every value): the data's age within 0.5 ms (it jitters by a few ticks as messages arrive a little early or
+#: late: 27 % of a demo master's points; what a person looks for, an outage's growing age, is a straight line and
+#: stays exact), the loop's lateness within 10 us (a tenth of the 100 us period: scheduler jitter, 47 % of the
+#: points; every overrun stays). On a 15 s demo's records the master's points fell from 264k to 106k, and the
+#: recordings from 0.47-0.49 to 0.25-0.32 MB/s per side (docs/running.md).
+SIMPLIFY_ABS = {"link/age_ms": 0.5, "timing/lateness_us": 10.0}
 
 _log = logging.getLogger(__name__)
 
@@ -439,7 +446,7 @@ class RerunSink:
 
     def _keep(self, channel: str, x: np.ndarray, v: np.ndarray) -> np.ndarray:
         """The samples of one channel's batch to send (:mod:`common.runtime.simplify`), its tolerance a
-        fraction (:data:`SIMPLIFY_REL`) of the channel's range seen so far."""
+        fraction (:data:`SIMPLIFY_REL`) of the channel's range seen so far, at least :data:`SIMPLIFY_ABS`."""
         from common.runtime.simplify import simplify
         fin = v[np.isfinite(v)]
         span = self._span.get(channel)
@@ -448,7 +455,7 @@ class RerunSink:
             span = [lo, hi] if span is None else [min(span[0], lo), max(span[1], hi)]
             self._span[channel] = span
         tol = SIMPLIFY_REL.get(channel, SIMPLIFY_REL_DEFAULT) * ((span[1] - span[0]) if span else 0.0)
-        return simplify(x, v, tol)
+        return simplify(x, v, max(tol, SIMPLIFY_ABS.get(channel, 0.0)))
 
     def send_blueprint(self, sides: Sequence[str] = ("master", "slave")) -> bool:
         """The panels of :meth:`_blueprint`, time panel on ``time``."""

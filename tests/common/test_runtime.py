@@ -575,13 +575,17 @@ def test_the_live_view_is_thinned_within_its_tolerance_and_the_file_holds_what_w
     batch = {name: np.zeros(n) for name in CHANNELS}
     batch["position/true"] = np.sin(2 * np.pi * 0.5 * ticks * 1e-4)       # smooth
     batch["link/safe"] = (ticks >= 1000).astype(float)                      # a step
-    batch["timing/lateness_us"] = np.random.default_rng(0).normal(0, 5, n)  # noise: kept
+    # noise well above the lateness's 10 us floor (SIMPLIFY_ABS): kept
+    batch["timing/lateness_us"] = np.random.default_rng(0).normal(0, 200, n)
+    # the data's age jittering by 0-3 ticks (0-0.3 ms), under its 0.5 ms floor: a few points
+    batch["link/age_ms"] = 0.1 * np.random.default_rng(1).integers(0, 4, n)
     for k in range(4):
         assert sink.send(batch, ticks + k * n, 1e-4)
     sink.close()
     pts = sink.points_by_channel
     assert pts["link/safe"] <= 4 * 4 and pts["position/true"] < 0.05 * 4 * n
     assert pts["timing/lateness_us"] > 0.9 * 4 * n
+    assert pts["link/age_ms"] < 0.01 * 4 * n
     assert sink.values_offered == 4 * n * len(batch) and sink.points_sent == sum(pts.values())
     out = _rerun(env, "rrd", "print", "-v", str(tmp_path / "m.rrd")).stdout
     assert _scalar_rows(out) == {f"/master/{name}": pts[name] for name in batch}
