@@ -136,7 +136,9 @@ class DeviceSide:
         self.bad_readings = 0
         self.bad_writes = 0
         self.first_fault: str | None = None
-        self._last_v = 0.0
+        # what stands in for a simulation's truth with a real device, made once (the recorder asks every tick)
+        self._measured = DeviceSide._Measured(self)
+        self._estimate = lambda t: float(side.f_hat)
 
     def __getattr__(self, name):
         if name.startswith("__") or "side" not in self.__dict__:   # copy/pickle probing a half-made object
@@ -147,9 +149,9 @@ class DeviceSide:
                 return getattr(world, name)
             # a real device: no truth to record; the reading and the observer's estimate stand in for it
             if name == "state":
-                return DeviceSide._Measured(self)
+                return self._measured
             if name in ("contact_force", "hand_force_on_device", "true_force"):
-                return lambda t: float(self.side.f_hat)
+                return self._estimate
             if name in ("hand_anchor", "set_hand_anchor"):
                 raise ConfigError(f"device {self.device.name!r} has no simulated hand to move: the operator page "
                                   f"(--operator-http) drives a simulated master only (--device simulated or none)")
@@ -169,7 +171,7 @@ class DeviceSide:
         try:
             r = self.device.read(tick)
             x, v = float(r[0]), float(r[1])
-        except (DeviceError, TypeError, ValueError, IndexError, OSError) as e:
+        except Exception as e:  # noqa: BLE001 -- a driver's failure, whatever it is, must not stop the loop
             self.bad_readings += 1
             self._fault(f"tick {tick}: read failed: {type(e).__name__}: {e}")
             return False
@@ -181,7 +183,6 @@ class DeviceSide:
             return False
         S = self.side.S
         S[self._s_x], S[self._s_v] = x, v
-        self._last_v = v
         return True
 
     def _write(self, tick: int) -> None:
@@ -190,7 +191,7 @@ class DeviceSide:
         try:
             applied = self.device.write(tick, u)
             applied = u if applied is None else float(applied)
-        except (DeviceError, TypeError, ValueError, OSError) as e:
+        except Exception as e:  # noqa: BLE001 -- a driver's failure, whatever it is, must not stop the loop
             self.bad_writes += 1
             self._fault(f"tick {tick}: write of {u!r} A failed: {type(e).__name__}: {e}")
             return

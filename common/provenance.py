@@ -11,7 +11,7 @@ import platform
 import subprocess
 from pathlib import Path
 
-_DISTS = ("numpy", "scipy", "matplotlib", "msgpack", "eclipse-zenoh", "rerun-sdk", "teleop-smc")
+_DISTS = ("numpy", "scipy", "numba", "matplotlib", "msgpack", "eclipse-zenoh", "rerun-sdk", "teleop-smc")
 _SOURCE_DIR = Path(__file__).resolve().parent.parent   # the checkout holding common/
 
 

@@ -78,11 +78,6 @@ def identity() -> dict[str, Any]:
     from common.provenance import versions
 
     v = versions()
-    try:
-        import numba
-        v["numba"] = numba.__version__
-    except ImportError:                 # pragma: no cover -- numba is a dependency
-        v["numba"] = "not installed"
     v.pop("teleop-smc", None)           # the package version says less than the digest
     return {"sources": source_digest(), "versions": v, "jit_disabled": os.environ.get("NUMBA_DISABLE_JIT", "0")}
 
@@ -326,7 +321,7 @@ class LocalCluster:
         env = dict(os.environ, OPENBLAS_NUM_THREADS="1", OMP_NUM_THREADS="1", MKL_NUM_THREADS="1",
                    **{PROFILE_ENV: "False"},
                    PYTHONPATH=os.pathsep.join(p for p in (str(_ROOT), os.environ.get("PYTHONPATH")) if p))
-        log = open(self.directory / "cluster.log", "ab")
+        log = self._log = open(self.directory / "cluster.log", "ab")
         common = ["--no-dashboard"]
         self._procs.append(subprocess.Popen(
             [sys.executable, "-m", "distributed.cli.dask_scheduler", "--host", "127.0.0.1", "--port", "0",
@@ -372,6 +367,9 @@ class LocalCluster:
         for p in reversed(self._procs):   # workers first, so they do not try to reconnect to a gone scheduler
             stop_process(p, grace_s=15)   # SIGINT: Dask's processes close cleanly on it
         self._procs.clear()
+        if getattr(self, "_log", None) is not None:
+            self._log.close()
+            self._log = None
         tmp = getattr(self, "_tmp", None)
         if tmp is not None:
             tmp.cleanup()

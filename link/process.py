@@ -224,9 +224,12 @@ def _warm_process_paths(side) -> None:
     with the late start above put the slave in its overload safe state in every demo) and a restarted master's
     placement (2 ms: the hand's intent evaluated, the encoder read), so that no kernel is loaded inside the loop."""
     side.true_force(0.0)
-    if hasattr(side, "place_at"):    # on a copy: the side itself must start as built
+    owner = side
+    if hasattr(side, "device"):      # a common.device.DeviceSide: copy the side object that places, never the
+        owner = getattr(side.device, "world", None) or side.side      # driver (it may hold ports and handles)
+    if hasattr(owner, "place_at"):   # on a copy: the side itself must start as built
         import copy
-        copy.deepcopy(side).place_at(1)
+        copy.deepcopy(owner).place_at(1)
 
 
 def _run(role, build_side, scenario_cls, args) -> int:

@@ -226,3 +226,39 @@ def test_the_operator_page_moves_the_simulated_hand_and_refuses_a_real_device():
     assert side.device.world.hand_anchor == 0.5 and side.side.hand_anchor == 0.0
     with pytest.raises(ConfigError, match="no simulated hand to move.*--operator-http"):
         DeviceSide(_master(), Scripted([0.0])).set_hand_anchor(0.1)
+
+
+def test_a_driver_raising_anything_is_counted_not_raised():
+    """Not only DeviceError: a driver bug (RuntimeError, KeyError, ...) in read or write must not stop the loop."""
+    from common.bilateral import PeerSample
+
+    class Buggy(Scripted):
+        def read(self, tick):
+            if tick == 3:
+                raise KeyError("calibration")
+            return super().read(tick)
+
+        def write(self, tick, command):
+            if tick == 4:
+                raise RuntimeError("driver bug")
+            return super().write(tick, command)
+
+    dev = Buggy([0.0] * 10)
+    side = DeviceSide(_slave(), dev)
+    for k in range(10):
+        side.step(k, PeerSample(k, k, 0.1, 0.0, 0.0))
+    assert side.bad_readings == 1 and side.bad_writes == 1
+    assert "tick 3: read failed: KeyError" in side.first_fault
+
+
+def test_the_process_warm_up_never_copies_a_driver():
+    """link/process.py warms a restarted master's placement on a copy: of the side, not of a driver that cannot
+    be copied (a serial port)."""
+    from link.process import _warm_process_paths
+
+    class Uncopyable(Scripted):
+        def __deepcopy__(self, memo):
+            raise TypeError("cannot copy an open port")
+
+    _warm_process_paths(DeviceSide(_master(), Uncopyable([0.0])))
+    _warm_process_paths(DeviceSide(_master(), SimulatedDevice(_master())))

@@ -188,7 +188,7 @@ def test_run_writes_summary_and_scenario(registry, tmp_path):
     assert summary["figures"] == ["trace.txt"]
     run = summary["run"]
     assert set(run) == {"commit", "versions", "started_at", "elapsed_s", "hostname", "out_dir"}
-    assert set(run["versions"]) == {"python", "numpy", "scipy", "matplotlib", "msgpack", "eclipse-zenoh",
+    assert set(run["versions"]) == {"python", "numpy", "scipy", "numba", "matplotlib", "msgpack", "eclipse-zenoh",
                                     "rerun-sdk", "teleop-smc"}
     assert run["commit"] == "unknown" or set(run["commit"]) == {"sha", "dirty"}
     assert Path(run["out_dir"]) == out.resolve()
